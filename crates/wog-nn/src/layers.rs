@@ -1,0 +1,195 @@
+//! Shared layers. Parameter names mirror the Hugging Face / timm checkpoints (`weight`, `bias`).
+
+use crate::{Init, Path, Tensor};
+use serde::{Deserialize, Serialize};
+
+/// Standard transformer weight init: N(0, 0.02).
+pub const INIT_STD: f64 = 0.02;
+
+pub fn normal_init() -> Init {
+    Init::Randn { mean: 0.0, stdev: INIT_STD }
+}
+
+/// y = x Wᵀ + b. `weight`: [out, in], `bias`: [out].
+#[derive(Debug)]
+pub struct Linear {
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(vs: Path, in_dim: i64, out_dim: i64, bias: bool) -> Self {
+        Self::with_init(vs, in_dim, out_dim, bias, normal_init())
+    }
+
+    pub fn with_init(vs: Path, in_dim: i64, out_dim: i64, bias: bool, init: Init) -> Self {
+        let weight = vs.var("weight", &[out_dim, in_dim], init);
+        let bias = bias.then(|| vs.var("bias", &[out_dim], Init::Const(0.0)));
+        Self { weight, bias }
+    }
+
+    /// Zero-initialised (DiT adaLN-Zero and final layers).
+    pub fn zeros(vs: Path, in_dim: i64, out_dim: i64, bias: bool) -> Self {
+        Self::with_init(vs, in_dim, out_dim, bias, Init::Const(0.0))
+    }
+
+    pub fn num_params(in_dim: i64, out_dim: i64, bias: bool) -> u64 {
+        (in_dim * out_dim + if bias { out_dim } else { 0 }) as u64
+    }
+
+    /// [.., in] -> [.., out]
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        x.linear(&self.weight, self.bias.as_ref())
+    }
+}
+
+/// LayerNorm with affine `weight`/`bias`.
+#[derive(Debug)]
+pub struct LayerNorm {
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+    pub dim: i64,
+    pub eps: f64,
+}
+
+impl LayerNorm {
+    pub fn new(vs: Path, dim: i64, eps: f64) -> Self {
+        Self {
+            weight: vs.var("weight", &[dim], Init::Const(1.0)),
+            bias: Some(vs.var("bias", &[dim], Init::Const(0.0))),
+            dim,
+            eps,
+        }
+    }
+
+    /// A LayerNorm without learnable parameters (DiT's pre-modulation norm).
+    pub fn no_affine(dim: i64, eps: f64, device: crate::Device) -> Self {
+        let ones = Tensor::ones([dim], (crate::Kind::Float, device));
+        Self { weight: ones, bias: None, dim, eps }
+    }
+
+    pub fn num_params(dim: i64) -> u64 {
+        2 * dim as u64
+    }
+
+    /// [.., dim] -> [.., dim]
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let w = if self.weight.kind() == x.kind() { self.weight.shallow_clone() } else { self.weight.to_kind(x.kind()) };
+        let b = self.bias.as_ref().map(|b| b.to_kind(x.kind()));
+        x.layer_norm([self.dim], Some(&w), b.as_ref(), self.eps, true)
+    }
+}
+
+/// RMSNorm as in Llama: x / rms(x) * weight, computed in f32.
+#[derive(Debug)]
+pub struct RmsNorm {
+    pub weight: Tensor,
+    pub eps: f64,
+}
+
+impl RmsNorm {
+    pub fn new(vs: Path, dim: i64, eps: f64) -> Self {
+        Self { weight: vs.var("weight", &[dim], Init::Const(1.0)), eps }
+    }
+
+    pub fn num_params(dim: i64) -> u64 {
+        dim as u64
+    }
+
+    /// [.., dim] -> [.., dim]
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let kind = x.kind();
+        let xf = x.to_kind(crate::Kind::Float);
+        let var = xf.pow_tensor_scalar(2).mean_dim(-1, true, crate::Kind::Float);
+        let normed = xf * (var + self.eps).rsqrt();
+        normed.to_kind(kind) * self.weight.to_kind(kind)
+    }
+}
+
+/// Token embedding table `weight`: [vocab, dim].
+#[derive(Debug)]
+pub struct Embedding {
+    pub weight: Tensor,
+}
+
+impl Embedding {
+    pub fn new(vs: Path, vocab: i64, dim: i64) -> Self {
+        Self { weight: vs.var("weight", &[vocab, dim], normal_init()) }
+    }
+
+    /// [..] (i64 ids) -> [.., dim]
+    pub fn forward(&self, ids: &Tensor) -> Tensor {
+        Tensor::embedding(&self.weight, ids, -1, false, false)
+    }
+}
+
+/// Point-wise activations used by the checkpoints we load.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    /// Exact (erf) GELU.
+    #[default]
+    Gelu,
+    /// tanh-approximated GELU (`gelu_pytorch_tanh`).
+    #[serde(alias = "gelu_pytorch_tanh", alias = "gelu_new")]
+    GeluTanh,
+    #[serde(alias = "swish")]
+    Silu,
+    QuickGelu,
+    Relu,
+}
+
+impl Activation {
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        match self {
+            Activation::Gelu => x.gelu("none"),
+            Activation::GeluTanh => x.gelu("tanh"),
+            Activation::Silu => x.silu(),
+            Activation::QuickGelu => x * (x * 1.702).sigmoid(),
+            Activation::Relu => x.relu(),
+        }
+    }
+}
+
+/// Two-layer MLP `fc1` -> act -> `fc2` (ViT / SigLIP / DiT naming).
+#[derive(Debug)]
+pub struct Mlp {
+    pub fc1: Linear,
+    pub fc2: Linear,
+    pub act: Activation,
+}
+
+impl Mlp {
+    pub fn new(vs: Path, dim: i64, hidden: i64, act: Activation) -> Self {
+        Self::named(vs, "fc1", "fc2", dim, hidden, dim, act)
+    }
+
+    /// Same MLP under other parameter names (`mlp.fc1`/`mlp.fc2`, `intermediate.dense`/`output.dense`, ...).
+    pub fn named(vs: Path, n1: &str, n2: &str, dim: i64, hidden: i64, out: i64, act: Activation) -> Self {
+        Self { fc1: Linear::new(&vs / n1, dim, hidden, true), fc2: Linear::new(&vs / n2, hidden, out, true), act }
+    }
+
+    pub fn num_params(dim: i64, hidden: i64, out: i64) -> u64 {
+        Linear::num_params(dim, hidden, true) + Linear::num_params(hidden, out, true)
+    }
+
+    /// [.., dim] -> [.., out]
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        self.fc2.forward(&self.act.forward(&self.fc1.forward(x)))
+    }
+}
+
+/// Sinusoidal embedding of a scalar (DiT timestep embedding, "frequency" half cos, half sin).
+/// `t`: [batch] -> [batch, dim]
+pub fn sinusoidal_embedding(t: &Tensor, dim: i64, max_period: f64) -> Tensor {
+    let half = dim / 2;
+    let device = t.device();
+    let freqs = (Tensor::arange(half, (crate::Kind::Float, device)) * (-(max_period.ln()) / half as f64)).exp();
+    let args = t.to_kind(crate::Kind::Float).unsqueeze(-1) * freqs.unsqueeze(0);
+    let emb = Tensor::cat(&[args.cos(), args.sin()], -1);
+    if dim % 2 == 1 {
+        Tensor::cat(&[emb.shallow_clone(), emb.zeros_like().narrow(-1, 0, 1)], -1)
+    } else {
+        emb
+    }
+}

@@ -1,0 +1,84 @@
+//! The engine boundary of wog.
+//!
+//! Every other crate reaches libtorch only through the names exported here: tensors, the parameter
+//! store, the shared layers (linear, norms, attention, MLPs, convolutions) and checkpoint I/O.
+//! Swapping the engine means re-implementing this crate, not the model code.
+
+pub mod attention;
+pub mod io;
+pub mod layers;
+pub mod params;
+
+pub use tch::{nn::Init, nn::Path, nn::VarStore, no_grad, no_grad_guard, Device, Kind, Tensor};
+
+/// Errors of the engine layer: checkpoint files, shapes, parameters.
+#[derive(Debug, thiserror::Error)]
+pub enum NnError {
+    #[error("{file}: {msg}")]
+    File { file: String, msg: String },
+    #[error("{file}: tensor `{name}` is missing")]
+    MissingTensor { file: String, name: String },
+    #[error("{file}: tensor `{name}` has shape {got:?}, expected {expected:?}")]
+    ShapeMismatch { file: String, name: String, got: Vec<i64>, expected: Vec<i64> },
+    #[error("{file}: tensor `{name}` has unsupported dtype {dtype}")]
+    Dtype { file: String, name: String, dtype: String },
+    #[error("shape error: {0}")]
+    Shape(String),
+    #[error("torch: {0}")]
+    Torch(#[from] tch::TchError),
+    #[error("io: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+pub type Result<T> = std::result::Result<T, NnError>;
+
+/// Seeds libtorch's global generator (CPU and CUDA).
+pub fn manual_seed(seed: u64) {
+    tch::manual_seed(seed as i64);
+}
+
+/// Sets the number of intra-op threads libtorch uses on CPU.
+pub fn set_num_threads(n: usize) {
+    tch::set_num_threads(n as i32);
+}
+
+/// The best available device: the first CUDA device when libtorch sees one, else the CPU.
+pub fn best_device() -> Device {
+    Device::cuda_if_available()
+}
+
+/// Parses "cpu", "cuda", "cuda:N" or "auto".
+pub fn parse_device(s: &str) -> Result<Device> {
+    match s {
+        "cpu" => Ok(Device::Cpu),
+        "auto" => Ok(best_device()),
+        "cuda" => Ok(Device::Cuda(0)),
+        s if s.starts_with("cuda:") => s[5..]
+            .parse::<usize>()
+            .map(Device::Cuda)
+            .map_err(|_| NnError::Shape(format!("bad device `{s}`: expected cpu, auto, cuda or cuda:N"))),
+        s => Err(NnError::Shape(format!("bad device `{s}`: expected cpu, auto, cuda or cuda:N"))),
+    }
+}
+
+/// Parses "f32", "bf16", "f16".
+pub fn parse_kind(s: &str) -> Result<Kind> {
+    match s {
+        "f32" | "float32" => Ok(Kind::Float),
+        "bf16" | "bfloat16" => Ok(Kind::BFloat16),
+        "f16" | "float16" => Ok(Kind::Half),
+        s => Err(NnError::Shape(format!("bad dtype `{s}`: expected f32, bf16 or f16"))),
+    }
+}
+
+/// Checks that `t` has exactly `expected` dims, where -1 matches any size; `what` names the input.
+pub fn check_shape(what: &str, t: &Tensor, expected: &[i64]) -> Result<()> {
+    let got = t.size();
+    let ok = got.len() == expected.len() && got.iter().zip(expected).all(|(g, e)| *e < 0 || g == e);
+    if ok {
+        Ok(())
+    } else {
+        let exp: Vec<String> = expected.iter().map(|e| if *e < 0 { "_".into() } else { e.to_string() }).collect();
+        Err(NnError::Shape(format!("{what}: got shape {got:?}, expected [{}]", exp.join(", "))))
+    }
+}

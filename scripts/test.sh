@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# The project's test command (README, .ci/run): set-up, then every Rust and Python test.
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$root"
+bash scripts/setup.sh
+source scripts/env.sh
+echo "[test] cargo test --workspace --release"
+cargo test --workspace --release 2>&1
