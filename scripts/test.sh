@@ -5,5 +5,5 @@ root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
 bash scripts/setup.sh
 source scripts/env.sh
-echo "[test] cargo test --workspace --release"
-cargo test --workspace --release 2>&1
+echo "[test] cargo test --workspace"
+cargo test --workspace 2>&1
