@@ -40,7 +40,15 @@ pub struct AttnConfig {
 
 impl AttnConfig {
     pub fn self_attn(dim: i64, num_heads: i64) -> Self {
-        Self { dim, kv_dim: dim, num_heads, num_kv_heads: num_heads, head_dim: dim / num_heads, qkv_bias: true, out_bias: true }
+        Self {
+            dim,
+            kv_dim: dim,
+            num_heads,
+            num_kv_heads: num_heads,
+            head_dim: dim / num_heads,
+            qkv_bias: true,
+            out_bias: true,
+        }
     }
 
     pub fn cross_attn(dim: i64, kv_dim: i64, num_heads: i64) -> Self {

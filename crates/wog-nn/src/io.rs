@@ -33,10 +33,7 @@ impl SafetensorsFile {
 
     /// The file's `__metadata__` map.
     pub fn metadata(&self) -> HashMap<String, String> {
-        SafeTensors::read_metadata(&self.mmap)
-            .ok()
-            .and_then(|(_, m)| m.metadata().clone())
-            .unwrap_or_default()
+        SafeTensors::read_metadata(&self.mmap).ok().and_then(|(_, m)| m.metadata().clone()).unwrap_or_default()
     }
 
     pub fn shape(&self, name: &str) -> Option<Vec<i64>> {
@@ -154,7 +151,11 @@ pub fn tensor_bytes(t: &Tensor) -> Vec<u8> {
 
 /// Writes `tensors` to `path` atomically: a temp file beside it, fsync, rename, fsync of the folder.
 /// Either the old file or the complete new one exists at every moment.
-pub fn save_safetensors(path: impl AsRef<FsPath>, tensors: &[(String, Tensor)], metadata: BTreeMap<String, String>) -> Result<()> {
+pub fn save_safetensors(
+    path: impl AsRef<FsPath>,
+    tensors: &[(String, Tensor)],
+    metadata: BTreeMap<String, String>,
+) -> Result<()> {
     let path = path.as_ref();
     let mut data: Vec<(String, Vec<u8>, Dtype, Vec<usize>)> = Vec::with_capacity(tensors.len());
     for (n, t) in tensors {
@@ -174,11 +175,8 @@ pub fn save_safetensors(path: impl AsRef<FsPath>, tensors: &[(String, Tensor)], 
 pub fn write_atomic(path: &FsPath, bytes: &[u8]) -> Result<()> {
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(FsPath::new("."));
     std::fs::create_dir_all(dir).map_err(|e| file_err(path, format!("cannot create folder: {e}")))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        path.file_name().and_then(|s| s.to_str()).unwrap_or("file"),
-        std::process::id()
-    ));
+    let tmp =
+        dir.join(format!(".{}.tmp{}", path.file_name().and_then(|s| s.to_str()).unwrap_or("file"), std::process::id()));
     {
         let mut f = std::fs::File::create(&tmp).map_err(|e| file_err(&tmp, format!("cannot create: {e}")))?;
         f.write_all(bytes).map_err(|e| file_err(&tmp, format!("write: {e}")))?;

@@ -74,7 +74,8 @@ impl LayerNorm {
 
     /// [.., dim] -> [.., dim]
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        let w = if self.weight.kind() == x.kind() { self.weight.shallow_clone() } else { self.weight.to_kind(x.kind()) };
+        let w =
+            if self.weight.kind() == x.kind() { self.weight.shallow_clone() } else { self.weight.to_kind(x.kind()) };
         let b = self.bias.as_ref().map(|b| b.to_kind(x.kind()));
         x.layer_norm([self.dim], Some(&w), b.as_ref(), self.eps, true)
     }
