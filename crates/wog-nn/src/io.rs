@@ -90,6 +90,18 @@ pub fn load_into(
     prefix: &str,
     want: impl Fn(&str) -> bool,
 ) -> Result<LoadReport> {
+    let mut report = load_mapped(vs, files, |n| want(n).then(|| format!("{prefix}{n}")))?;
+    report.unused.retain(|k| k.starts_with(prefix));
+    Ok(report)
+}
+
+/// Like [`load_into`], with a free mapping from a variable's name to the file's tensor name
+/// (`None`: leave that variable as it is). `unused` lists every tensor of the files nobody took.
+pub fn load_mapped(
+    vs: &VarStore,
+    files: &[SafetensorsFile],
+    map: impl Fn(&str) -> Option<String>,
+) -> Result<LoadReport> {
     let mut index: HashMap<String, usize> = HashMap::new();
     for (i, f) in files.iter().enumerate() {
         for n in f.names() {
@@ -97,12 +109,12 @@ pub fn load_into(
         }
     }
     let mut used = std::collections::HashSet::new();
-    let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(n, _)| want(n)).collect();
+    let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     vars.sort_by(|a, b| a.0.cmp(&b.0));
     let first_file = files.first().map(|f| f.path.display().to_string()).unwrap_or_else(|| "<no file>".into());
     let mut report = LoadReport::default();
     for (name, mut var) in vars {
-        let key = format!("{prefix}{name}");
+        let Some(key) = map(&name) else { continue };
         let Some(&fi) = index.get(&key) else {
             return Err(NnError::MissingTensor { file: first_file, name: key });
         };
@@ -120,7 +132,7 @@ pub fn load_into(
         used.insert(key);
         report.loaded += 1;
     }
-    let mut unused: Vec<String> = index.into_keys().filter(|k| k.starts_with(prefix) && !used.contains(k)).collect();
+    let mut unused: Vec<String> = index.into_keys().filter(|k| !used.contains(k)).collect();
     unused.sort();
     report.unused = unused;
     Ok(report)
