@@ -37,9 +37,15 @@ impl Linear {
         (in_dim * out_dim + if bias { out_dim } else { 0 }) as u64
     }
 
-    /// [.., in] -> [.., out]
+    /// [.., in] -> [.., out]. Computes in `x`'s dtype: f32 master weights are cast for a bf16 input
+    /// (mixed precision; gradients flow back to the f32 weights).
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        x.linear(&self.weight, self.bias.as_ref())
+        if x.kind() == self.weight.kind() {
+            x.linear(&self.weight, self.bias.as_ref())
+        } else {
+            let b = self.bias.as_ref().map(|b| b.to_kind(x.kind()));
+            x.linear(&self.weight.to_kind(x.kind()), b.as_ref())
+        }
     }
 }
 
