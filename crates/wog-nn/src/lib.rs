@@ -5,11 +5,12 @@
 //! Swapping the engine means re-implementing this crate, not the model code.
 
 pub mod attention;
+pub mod conv;
 pub mod io;
 pub mod layers;
 pub mod params;
 
-pub use tch::{nn::Init, nn::Path, nn::VarStore, no_grad, no_grad_guard, Device, Kind, Tensor};
+pub use tch::{nn::Init, nn::Path, nn::VarStore, no_grad, no_grad_guard, Device, Kind, TchError, Tensor};
 
 /// Errors of the engine layer: checkpoint files, shapes, parameters.
 #[derive(Debug, thiserror::Error)]
@@ -40,6 +41,11 @@ pub fn manual_seed(seed: u64) {
 /// Sets the number of intra-op threads libtorch uses on CPU.
 pub fn set_num_threads(n: usize) {
     tch::set_num_threads(n as i32);
+}
+
+/// Number of intra-op threads libtorch uses on CPU.
+pub fn get_num_threads() -> usize {
+    tch::get_num_threads().max(1) as usize
 }
 
 /// The best available device: the first CUDA device when libtorch sees one, else the CPU.
