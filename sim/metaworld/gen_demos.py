@@ -1,0 +1,231 @@
+#!/usr/bin/env python
+"""Scripted-expert demonstrations on Meta-World v3, written as a LeRobot v3.0 dataset (h264).
+
+    MUJOCO_GL=egl .venvs/sim/bin/python sim/metaworld/gen_demos.py --out /work/data/metaworld10
+    ... --tasks reach-v3,push-v3 --episodes 2 --out /tmp/demo
+
+For each task (default: the 10-task suite marked in tasks.toml) the scripted expert from
+`metaworld.policies` runs on the MT1 layouts of --seed (default 0, the training layouts; the
+evaluation layouts are seed 1 and are never used here). Only successful episodes are kept; an
+episode ends at the first step with info["success"] (or fails at the 500-step cap). If the
+50 layouts of --seed yield fewer than --episodes successes (door-open's expert fails a few),
+layouts are drawn from further seeds --seed + 1000, + 2000, ... (never the eval seed) to fill up;
+which (seed, layout) every episode came from is recorded in expert_success.json.
+
+Dataset features (fps 80, Meta-World's control rate):
+  observation.image               video 128x128x3, corner4 camera rotated 180 deg, no shadows
+  observation.state               float32 [4]  hand xyz + gripper opening (obs[:4]) -- the policy input
+  observation.environment_state   float32 [39] full Meta-World observation (privileged; analysis only)
+  action                          float32 [4]  xyz delta + gripper effort, clipped to [-1, 1]
+  timestamp, frame_index, episode_index, index, task_index  (LeRobot defaults)
+Frame t holds the observation before action t; the last frame is the one whose action succeeded.
+
+Also writes <out>/expert_success.json: per task the expert's success rate on the layouts tried,
+episodes kept, steps, and generation time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+
+import simlib  # noqa: E402
+from lerobot_v3 import DatasetWriteError, LeRobotV3Writer  # noqa: E402
+
+FEATURES = {
+    "observation.image": {
+        "dtype": "video",
+        "shape": [simlib.IMAGE_SIZE, simlib.IMAGE_SIZE, 3],
+        "names": ["height", "width", "channels"],
+    },
+    "observation.state": {
+        "dtype": "float32",
+        "shape": [simlib.STATE_DIM],
+        "names": ["hand_x", "hand_y", "hand_z", "gripper_opening"],
+    },
+    "observation.environment_state": {"dtype": "float32", "shape": [simlib.ENV_STATE_DIM], "names": None},
+    "action": {"dtype": "float32", "shape": [simlib.ACTION_DIM], "names": ["dx", "dy", "dz", "gripper"]},
+}
+
+
+def run_expert_episode(env: simlib.EpisodeEnv, policy, layout, record: bool = True) -> dict:
+    """Runs the scripted expert from `layout` until success or the step cap.
+
+    Returns {"success", "steps", and (if record) "images" [T,H,W,3] u8, "state" [T,4],
+    "env_state" [T,39], "action" [T,4] float32, "render_s"}.
+    """
+    img, obs = env.reset(layout)
+    images, states, env_states, actions = [], [], [], []
+    success, render_s = False, 0.0
+    for _ in range(env.max_steps):
+        a = np.clip(policy.get_action(obs), -1.0, 1.0).astype(np.float32)
+        if record:
+            images.append(img)
+            states.append(simlib.proprio(obs))
+            env_states.append(np.asarray(obs, dtype=np.float32))
+        actions.append(a)
+        obs, _, _, truncated, info = env.step(a)
+        if info.get("success", 0.0) > 0.5:
+            success = True
+            break
+        if truncated:
+            break
+        if record:
+            t0 = time.perf_counter()
+            img = env.render()
+            render_s += time.perf_counter() - t0
+    out = {"success": success, "steps": len(actions), "render_s": render_s}
+    if record:
+        out.update(
+            images=np.stack(images),
+            state=np.stack(states),
+            env_state=np.stack(env_states),
+            action=np.stack(actions),
+        )
+    return out
+
+
+def fill_seeds(train_seed: int, eval_seed: int):
+    yield train_seed
+    k = 1
+    while True:
+        s = train_seed + 1000 * k
+        if s != eval_seed:
+            yield s
+        k += 1
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--tasks", default=None, help="comma-separated Meta-World v3 tasks, 'all', or omit for the 10-task suite")
+    ap.add_argument("--episodes", type=int, default=50, help="successful demos per task (default 50)")
+    ap.add_argument("--out", type=Path, required=True, help="dataset root to create (must not hold a dataset)")
+    ap.add_argument("--seed", type=int, default=simlib.TRAIN_SEED, help="MT1 benchmark seed of the layouts (default 0)")
+    ap.add_argument("--eval-seed", type=int, default=simlib.EVAL_SEED, help="never used for demos (default 1)")
+    ap.add_argument("--max-attempts", type=int, default=200, help="give up on a task after this many episodes")
+    ap.add_argument("--crf", type=int, default=23, help="h264 quality (LeRobot's default is 30; lower is better)")
+    ap.add_argument("--gop", type=int, default=2, help="keyframe interval (LeRobot's default g=2: fast seeking)")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    if args.seed == args.eval_seed:
+        print(f"error: --seed {args.seed} equals the evaluation seed; demos must come from other layouts", file=sys.stderr)
+        return 2
+    if args.episodes < 1:
+        print("error: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+    try:
+        tasks = simlib.resolve_tasks(args.tasks)
+        writer = LeRobotV3Writer(args.out, fps=simlib.FPS, features=FEATURES, robot_type="sawyer", crf=args.crf, gop=args.gop)
+    except (simlib.SimError, DatasetWriteError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    try:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks) * args.episodes, unit="demo", disable=args.no_progress)
+    except ImportError:  # plain prints instead
+        bar = None
+
+    report = {
+        "train_seed": args.seed,
+        "eval_seed": args.eval_seed,
+        "episodes_per_task": args.episodes,
+        "camera": simlib.CAMERA,
+        "image_size": simlib.IMAGE_SIZE,
+        "fps": simlib.FPS,
+        "tasks": {},
+    }
+    t_all = time.perf_counter()
+    total_frames = 0
+    for task, instruction in tasks:
+        t0 = time.perf_counter()
+        env = simlib.EpisodeEnv(task)
+        policy = simlib.expert_policy(task)
+        kept, tried, steps, frames, render_s, sources, failures = 0, 0, [], 0, 0.0, [], []
+        for seed in fill_seeds(args.seed, args.eval_seed):
+            for li, layout in enumerate(simlib.layouts(task, seed)):
+                if kept >= args.episodes or tried >= args.max_attempts:
+                    break
+                # Pass 1 without rendering (physics only, fast): failed layouts cost no frames.
+                # Expert and simulator are deterministic, so pass 2 replays the same episode.
+                probe = run_expert_episode(env, policy, layout, record=False)
+                tried += 1
+                if not probe["success"]:
+                    failures.append({"seed": seed, "layout": li, "steps": probe["steps"]})
+                    continue
+                ep = run_expert_episode(env, policy, layout)
+                render_s += ep["render_s"]
+                if not ep["success"] or ep["steps"] != probe["steps"]:
+                    raise RuntimeError(f"{task} seed {seed} layout {li}: expert replay was not deterministic")
+                ei = writer.add_episode(
+                    columns={
+                        "observation.state": ep["state"],
+                        "observation.environment_state": ep["env_state"],
+                        "action": ep["action"],
+                    },
+                    videos={"observation.image": ep["images"]},
+                    task=instruction,
+                )
+                kept += 1
+                steps.append(ep["steps"])
+                frames += ep["steps"]
+                sources.append({"episode_index": ei, "seed": seed, "layout": li})
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(task)
+                else:
+                    print(f"{task}: {kept}/{args.episodes} demos", flush=True)
+            if kept >= args.episodes or tried >= args.max_attempts:
+                break
+        env.close()
+        dt = time.perf_counter() - t0
+        total_frames += frames
+        report["tasks"][task] = {
+            "instruction": instruction,
+            "kept": kept,
+            "attempts": tried,
+            "expert_success_rate": kept / tried if tried else 0.0,
+            "failures": failures,
+            "steps_mean": float(np.mean(steps)) if steps else 0.0,
+            "steps_min": int(min(steps)) if steps else 0,
+            "steps_max": int(max(steps)) if steps else 0,
+            "frames": frames,
+            "seconds": round(dt, 2),
+            "render_ms_per_frame": round(1000 * render_s / max(1, frames - kept), 3),
+            "episodes": sources,
+        }
+        if kept < args.episodes:
+            print(f"warning: {task}: only {kept}/{args.episodes} successful demos in {tried} attempts", file=sys.stderr)
+    if bar is not None:
+        bar.close()
+    try:
+        info = writer.finalize()
+    except DatasetWriteError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    report["total_episodes"] = info["total_episodes"]
+    report["total_frames"] = info["total_frames"]
+    report["seconds"] = round(time.perf_counter() - t_all, 2)
+    (args.out / "expert_success.json").write_text(json.dumps(report, indent=2))
+    size = sum(p.stat().st_size for p in args.out.rglob("*") if p.is_file())
+    print(
+        f"wrote {args.out}: {info['total_episodes']} episodes, {info['total_frames']} frames, "
+        f"{len(tasks)} tasks, {size / 2**20:.1f} MiB in {report['seconds']:.1f} s"
+    )
+    for task, r in report["tasks"].items():
+        print(f"  {task:26s} expert {r['kept']}/{r['attempts']}  mean {r['steps_mean']:.0f} steps  {r['seconds']:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,172 @@
+"""Demo generation writes a valid LeRobot v3.0 layout; render settings; train/eval layouts differ."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import gen_demos  # noqa: E402
+import simlib  # noqa: E402
+
+pq = pytest.importorskip("pyarrow.parquet")
+av = pytest.importorskip("av")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds") / "reach2"
+    rc = gen_demos.main(["--tasks", "reach-v3", "--episodes", "2", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    return out
+
+
+def test_layout_files(dataset):
+    for rel in [
+        "meta/info.json",
+        "meta/stats.json",
+        "meta/tasks.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "data/chunk-000/file-000.parquet",
+        "videos/observation.image/chunk-000/file-000.mp4",
+        "expert_success.json",
+    ]:
+        assert (dataset / rel).is_file(), rel
+
+
+def test_info_json(dataset):
+    info = json.loads((dataset / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0"
+    assert info["fps"] == 80
+    assert info["total_episodes"] == 2
+    assert info["total_tasks"] == 1
+    assert info["splits"] == {"train": "0:2"}
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    f = info["features"]
+    assert f["observation.image"]["dtype"] == "video"
+    assert f["observation.image"]["shape"] == [128, 128, 3]
+    assert f["observation.image"]["info"]["video.codec"] == "h264"
+    assert f["observation.state"] == {"dtype": "float32", "shape": [4], "names": ["hand_x", "hand_y", "hand_z", "gripper_opening"]}
+    assert f["action"]["shape"] == [4] and f["action"]["dtype"] == "float32"
+    for k in ["timestamp", "frame_index", "episode_index", "index", "task_index"]:
+        assert f[k]["shape"] == [1]
+
+
+def test_data_parquet(dataset):
+    info = json.loads((dataset / "meta/info.json").read_text())
+    t = pq.read_table(dataset / "data/chunk-000/file-000.parquet")
+    assert t.column_names == [
+        "observation.state",
+        "observation.environment_state",
+        "action",
+        "timestamp",
+        "frame_index",
+        "episode_index",
+        "index",
+        "task_index",
+    ]
+    assert t.num_rows == info["total_frames"]
+    d = t.to_pydict()
+    act = np.array(d["action"], dtype=np.float32)
+    assert act.shape == (t.num_rows, 4) and np.all(np.abs(act) <= 1.0)
+    assert np.array(d["observation.state"]).shape == (t.num_rows, 4)
+    assert np.array(d["observation.environment_state"]).shape == (t.num_rows, 39)
+    assert d["index"] == list(range(t.num_rows))
+    ep = np.array(d["episode_index"])
+    fi = np.array(d["frame_index"])
+    ts = np.array(d["timestamp"], dtype=np.float32)
+    for e in (0, 1):
+        m = ep == e
+        assert list(fi[m]) == list(range(m.sum()))
+        np.testing.assert_allclose(ts[m], np.arange(m.sum()) / 80.0, atol=1e-6)
+    assert set(d["task_index"]) == {0}
+
+
+def test_episodes_and_tasks(dataset):
+    tasks = pq.read_table(dataset / "meta/tasks.parquet").to_pydict()
+    assert tasks["task"] == ["Reach a goal position."] and tasks["task_index"] == [0]
+    eps = pq.read_table(dataset / "meta/episodes/chunk-000/file-000.parquet").to_pydict()
+    assert eps["episode_index"] == [0, 1]
+    assert eps["tasks"] == [["Reach a goal position."]] * 2
+    n0, n1 = eps["length"]
+    assert eps["dataset_from_index"] == [0, n0] and eps["dataset_to_index"] == [n0, n0 + n1]
+    assert eps["videos/observation.image/from_timestamp"] == [0.0, n0 / 80]
+    assert eps["videos/observation.image/to_timestamp"] == [n0 / 80, (n0 + n1) / 80]
+    assert eps["data/chunk_index"] == [0, 0] and eps["meta/episodes/file_index"] == [0, 0]
+    img_mean = np.array(eps["stats/observation.image/mean"][0])
+    assert img_mean.shape == (3, 1, 1) and np.all((img_mean > 0) & (img_mean < 1))
+    stats = json.loads((dataset / "meta/stats.json").read_text())
+    assert stats["action"]["count"] == [n0 + n1]
+    for k in ["min", "max", "mean", "std", "q01", "q99"]:
+        assert len(stats["action"][k]) == 4
+    assert np.array(stats["observation.image"]["std"]).shape == (3, 1, 1)
+
+
+def test_video_matches_rows(dataset):
+    rows = pq.read_table(dataset / "data/chunk-000/file-000.parquet").num_rows
+    with av.open(str(dataset / "videos/observation.image/chunk-000/file-000.mp4")) as c:
+        s = c.streams.video[0]
+        assert s.codec_context.name == "h264"
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(s)]
+    assert len(frames) == rows
+    assert frames[0].shape == (128, 128, 3)
+    # The first decoded frame is the reset view of the first layout, within codec tolerance.
+    env = simlib.EpisodeEnv("reach-v3")
+    img, _ = env.reset(simlib.layouts("reach-v3", simlib.TRAIN_SEED)[0])
+    env.close()
+    assert np.abs(frames[0].astype(int) - img.astype(int)).mean() < 6.0
+
+
+def test_expert_report(dataset):
+    r = json.loads((dataset / "expert_success.json").read_text())
+    t = r["tasks"]["reach-v3"]
+    assert r["train_seed"] == 0 and r["eval_seed"] == 1
+    assert t["kept"] == 2 and t["attempts"] >= 2 and 0 < t["expert_success_rate"] <= 1
+    assert all(e["seed"] != 1 for e in t["episodes"])
+
+
+def test_render_settings_and_rotation():
+    env = simlib.make_env("reach-v3")
+    env.set_task(simlib.layouts("reach-v3", 0)[0])
+    env.reset()
+    cam = simlib.CameraRenderer(env.model)
+    img = cam.render(env.data)
+    assert env.model.vis.quality.offsamples == 0  # no MSAA
+    flags = cam.scene_flags
+    assert flags[simlib.mujoco.mjtRndFlag.mjRND_SHADOW] == 0
+    assert flags[simlib.mujoco.mjtRndFlag.mjRND_REFLECTION] == 0
+    raw = simlib.CameraRenderer(env.model, rotate=False).render(env.data)
+    assert img.shape == (128, 128, 3) and img.dtype == np.uint8
+    np.testing.assert_array_equal(img, raw[::-1, ::-1])
+    assert not np.array_equal(img, raw)
+    cam.close()
+    env.close()
+
+
+def test_train_and_eval_layouts_differ():
+    a = np.stack([simlib.layout_vec(t) for t in simlib.layouts("reach-v3", simlib.TRAIN_SEED)])
+    b = np.stack([simlib.layout_vec(t) for t in simlib.layouts("reach-v3", simlib.EVAL_SEED)])
+    assert a.shape == b.shape == (50, a.shape[1])
+    # No eval layout equals any train layout.
+    dist = np.abs(a[:, None, :] - b[None, :, :]).max(axis=-1)
+    assert dist.min() > 1e-6
+
+
+def test_visual_shifts_change_pixels_and_restore():
+    lay = simlib.layouts("push-v3", simlib.EVAL_SEED)[0]
+    imgs = {}
+    e = simlib.EpisodeEnv("push-v3")
+    for name in ["none", "lighting", "table", "camera", "none"]:
+        e.shift = simlib.VisualShift.parse(name)  # the same model: each reset re-applies from the saved defaults
+        imgs.setdefault(name, []).append(e.reset(lay)[0].astype(int))
+    e.close()
+    base = imgs["none"][0]
+    for name in ["lighting", "table", "camera"]:
+        assert np.abs(imgs[name][0] - base).mean() > 3.0, name
+    np.testing.assert_array_equal(imgs["none"][1], base)
+    with pytest.raises(simlib.SimError):
+        simlib.VisualShift.parse("fog")
