@@ -27,3 +27,21 @@ pub fn set_trainable(vs: &VarStore, trainable: impl Fn(&str) -> bool) -> usize {
 pub fn snapshot(vs: &VarStore) -> Vec<(String, Tensor)> {
     crate::io::named_variables(vs).into_iter().map(|(n, t)| (n, t.detach().copy())).collect()
 }
+
+/// A fingerprint of every variable's name, shape, dtype and bytes (FNV-1a 64, hex): keys caches of
+/// features computed by frozen weights, so other weights are never mistaken for these.
+pub fn fingerprint(vs: &VarStore) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for b in bytes {
+            h ^= *b as u64;
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    for (name, t) in crate::io::named_variables(vs) {
+        eat(name.as_bytes());
+        eat(format!("{:?}{:?}", t.size(), t.kind()).as_bytes());
+        eat(&crate::io::tensor_bytes(&t));
+    }
+    format!("{h:016x}")
+}
