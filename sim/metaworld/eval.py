@@ -1,0 +1,242 @@
+#!/usr/bin/env python
+"""Closed-loop evaluation on Meta-World v3 through an openpi-protocol policy server.
+
+    # the policy (the real server is `wog serve --checkpoint DIR`, Rust):
+    MUJOCO_GL=egl .venvs/sim/bin/python sim/metaworld/eval.py --host 127.0.0.1 --port 8000 \
+        --episodes 20 --shifts none,lighting,table,camera --out runs/eval/wog
+    # the scripted experts on the same layouts and shifts (the ceiling):
+    MUJOCO_GL=egl .venvs/sim/bin/python sim/metaworld/eval.py --expert --episodes 50 --out runs/eval/expert
+
+Per task: N episodes on the held-out MT1 layouts of --seed (default 1; demos come from seed 0),
+episode i on layout i mod 50. Every --execute (8) steps the client sends
+{"observation/image": uint8 [128, 128, 3], "observation/state": float32 [4], "prompt": str} through
+the unmodified `openpi_client.websocket_client_policy.WebsocketClientPolicy`; the reply's
+`actions` [horizon (16), 4] (un-normalised) is clipped to [-1, 1] and its first --execute rows
+are stepped. An episode succeeds at the first step with info["success"]; it fails at the env's
+max_path_length (500). Success rate per task with a 95% Wilson interval, the mean over tasks,
+and an mp4 of the first --videos episodes of each task and condition.
+
+Visual shifts (the analogue of the paper's OOD setup; each edits the mujoco model, see simlib):
+lighting (warm key lights, dim headlight), table (blue-tinted table, green floor, tinted walls),
+camera (corner4 moved 3 cm/3 cm/2 cm and turned 3 degrees). --shifts takes a comma list of
+conditions; a condition may combine shifts with "+", e.g. lighting+camera.
+
+Outputs under --out: results.json (per condition and task: successes, episodes, rate, ci95,
+mean steps, video paths) and results.md (a table, tasks as columns).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+
+import simlib  # noqa: E402
+
+
+def connect(host: str, port: int, timeout_s: float, api_key: str | None = None):
+    """WebsocketClientPolicy, retried until the server accepts or timeout_s passes."""
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return WebsocketClientPolicy(host=host, port=port, api_key=api_key)
+        except (OSError, Exception) as e:  # ConnectionRefused, InvalidHandshake, ...
+            if time.monotonic() > deadline:
+                raise SystemExit(f"error: no policy server at ws://{host}:{port} after {timeout_s:.0f} s ({e})")
+            time.sleep(0.5)
+
+
+def run_policy_episode(env, client, instruction, layout, execute, send_env_state, record) -> dict:
+    img, obs = env.reset(layout)
+    frames = [img] if record else []
+    plan: list[np.ndarray] = []
+    success, steps, queries, infer_s = False, 0, 0, 0.0
+    while steps < env.max_steps:
+        if not plan:
+            req = {
+                "observation/image": img,
+                "observation/state": simlib.proprio(obs),
+                "prompt": instruction,
+            }
+            if send_env_state:
+                req["observation/environment_state"] = np.asarray(obs, dtype=np.float32)
+            t0 = time.perf_counter()
+            reply = client.infer(req)
+            infer_s += time.perf_counter() - t0
+            queries += 1
+            actions = np.asarray(reply.get("actions") if isinstance(reply, dict) else None)
+            if actions.ndim != 2 or actions.shape[1] != simlib.ACTION_DIM or actions.shape[0] < 1:
+                raise SystemExit(f"error: server reply `actions` has shape {actions.shape}, expected [horizon, {simlib.ACTION_DIM}]")
+            if not np.all(np.isfinite(actions)):
+                raise SystemExit("error: server reply `actions` has non-finite values")
+            plan = [np.clip(a, -1.0, 1.0).astype(np.float32) for a in actions[:execute]]
+        obs, _, _, truncated, info = env.step(plan.pop(0))
+        steps += 1
+        if info.get("success", 0.0) > 0.5:
+            success = True
+        if success or truncated:
+            if record:
+                frames.append(env.render())
+            break
+        if not plan or record:
+            img = env.render()
+            if record:
+                frames.append(img)
+    return {"success": success, "steps": steps, "queries": queries, "infer_s": infer_s, "frames": frames}
+
+
+def run_expert_episode(env, policy, layout, record) -> dict:
+    img, obs = env.reset(layout)
+    frames = [img] if record else []
+    success, steps = False, 0
+    while steps < env.max_steps:
+        obs, _, _, truncated, info = env.step(np.clip(policy.get_action(obs), -1.0, 1.0))
+        steps += 1
+        if record:
+            frames.append(env.render())
+        if info.get("success", 0.0) > 0.5:
+            success = True
+            break
+        if truncated:
+            break
+    return {"success": success, "steps": steps, "queries": 0, "infer_s": 0.0, "frames": frames}
+
+
+def markdown(results: dict, tasks: list[str], title: str) -> str:
+    short = [t.removesuffix("-v3") for t in tasks]
+    lines = [f"# {title}", "", "| condition | " + " | ".join(short) + " | **avg** |", "|---" * (len(tasks) + 2) + "|"]
+    for cond, r in results["conditions"].items():
+        cells = []
+        for t in tasks:
+            x = r["tasks"][t]
+            lo, hi = x["ci95"]
+            cells.append(f"{100 * x['rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]")
+        lines.append(f"| {cond} | " + " | ".join(cells) + f" | **{100 * r['average']:.1f}** |")
+    lines += [
+        "",
+        f"Success rate in % [95% Wilson interval], {results['episodes_per_task']} episodes per task on MT1 seed "
+        f"{results['seed']} layouts; policy: {results['policy']}; chunks: execute {results['execute']} of the "
+        f"server's horizon. avg = mean of the per-task rates.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--port", type=int, default=8000)
+    ap.add_argument("--api-key", default=None)
+    ap.add_argument("--connect-timeout", type=float, default=120.0, help="seconds to wait for the server")
+    ap.add_argument("--expert", action="store_true", help="run the scripted experts instead of a server (the ceiling)")
+    ap.add_argument("--tasks", default=None, help="comma-separated tasks, 'all', or omit for the 10-task suite")
+    ap.add_argument("--episodes", type=int, default=10, help="episodes per task (layout i mod 50)")
+    ap.add_argument("--seed", type=int, default=simlib.EVAL_SEED, help="MT1 seed of the held-out layouts (default 1)")
+    ap.add_argument("--execute", type=int, default=8, help="actions executed per chunk before re-planning")
+    ap.add_argument("--shifts", default="none", help="comma list of conditions: none, lighting, table, camera, a+b, or 'all'")
+    ap.add_argument("--lighting", action="store_true", help="add the lighting shift to every condition")
+    ap.add_argument("--table-color", action="store_true", help="add the table/background colour shift to every condition")
+    ap.add_argument("--camera-shift", action="store_true", help="add the camera-pose shift to every condition")
+    ap.add_argument("--max-steps", type=int, default=None, help="episode cap (default: the env's max_path_length, 500); smoke tests only")
+    ap.add_argument("--videos", type=int, default=1, help="mp4s of the first N episodes per task and condition")
+    ap.add_argument("--send-env-state", action="store_true", help="also send the 39-D env obs (for random_server --policy expert)")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--name", default=None, help="policy name for the table (default: server metadata or 'expert')")
+    args = ap.parse_args(argv)
+    if args.episodes < 1 or args.execute < 1:
+        print("error: --episodes and --execute must be >= 1", file=sys.stderr)
+        return 2
+    warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+    try:
+        tasks = simlib.resolve_tasks(args.tasks)
+        conds = ["none", "lighting", "table", "camera"] if args.shifts == "all" else [c.strip() for c in args.shifts.split(",")]
+        extra = "+".join(n for n, on in (("lighting", args.lighting), ("table", args.table_color), ("camera", args.camera_shift)) if on)
+        shifts = {}
+        for c in conds:
+            spec = "+".join(p for p in (c if c != "none" else "", extra) if p) or "none"
+            sh = simlib.VisualShift.parse(spec)
+            shifts[sh.name] = sh
+    except simlib.SimError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    client, metadata = None, {}
+    if not args.expert:
+        client = connect(args.host, args.port, args.connect_timeout, args.api_key)
+        metadata = client.get_server_metadata()
+        print(f"connected to ws://{args.host}:{args.port}: {metadata}", flush=True)
+    policy_name = args.name or ("expert" if args.expert else str(metadata.get("model") or metadata.get("policy") or "server"))
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = {
+        "policy": policy_name,
+        "server_metadata": {str(k): (v if isinstance(v, (str, int, float, bool, list, dict, type(None))) else str(v)) for k, v in metadata.items()},
+        "seed": args.seed,
+        "episodes_per_task": args.episodes,
+        "execute": 1 if args.expert else args.execute,
+        "max_steps": None,
+        "conditions": {},
+    }
+    t_all = time.perf_counter()
+    for cname, shift in shifts.items():
+        cres = {"tasks": {}}
+        for task, instruction in tasks:
+            env = simlib.EpisodeEnv(task, shift=shift)
+            if args.max_steps is not None:
+                env.max_steps = min(env.max_steps, args.max_steps)
+            results["max_steps"] = env.max_steps
+            expert = simlib.expert_policy(task) if args.expert else None
+            lays = simlib.layouts(task, args.seed)
+            succ, steps, videos, t0, queries, infer_s = [], [], [], time.perf_counter(), 0, 0.0
+            for i in range(args.episodes):
+                record = i < args.videos
+                if args.expert:
+                    ep = run_expert_episode(env, expert, lays[i % len(lays)], record)
+                else:
+                    ep = run_policy_episode(env, client, instruction, lays[i % len(lays)], args.execute, args.send_env_state, record)
+                succ.append(ep["success"])
+                steps.append(ep["steps"])
+                queries += ep["queries"]
+                infer_s += ep["infer_s"]
+                if record:
+                    vp = args.out / "videos" / cname / f"{task}_ep{i:03d}_{'ok' if ep['success'] else 'fail'}.mp4"
+                    simlib.write_mp4(vp, ep["frames"])
+                    videos.append(str(vp.relative_to(args.out)))
+            env.close()
+            k, n = int(sum(succ)), len(succ)
+            cres["tasks"][task] = {
+                "instruction": instruction,
+                "successes": k,
+                "episodes": n,
+                "rate": k / n,
+                "ci95": list(simlib.wilson_interval(k, n)),
+                "per_episode": [bool(s) for s in succ],
+                "steps_mean": float(np.mean(steps)),
+                "queries": queries,
+                "round_trip_ms_mean": round(1000 * infer_s / queries, 3) if queries else None,
+                "seconds": round(time.perf_counter() - t0, 2),
+                "videos": videos,
+            }
+            print(f"[{cname}] {task:26s} {k}/{n}  ({time.perf_counter() - t0:.1f} s)", flush=True)
+        cres["average"] = float(np.mean([r["rate"] for r in cres["tasks"].values()]))
+        results["conditions"][cname] = cres
+        print(f"[{cname}] average {100 * cres['average']:.1f}%", flush=True)
+    results["seconds"] = round(time.perf_counter() - t_all, 2)
+    (args.out / "results.json").write_text(json.dumps(results, indent=2))
+    md = markdown(results, [t for t, _ in tasks], f"Meta-World closed-loop success: {policy_name}")
+    (args.out / "results.md").write_text(md)
+    print(md)
+    print(f"wrote {args.out / 'results.json'} and {args.out / 'results.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
