@@ -126,7 +126,7 @@ def proprio(obs: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------
 # Visual shifts: the analogue of the paper's out-of-distribution setup. Each edits the mujoco
-# model in place; `reset_model_visuals` restores the values saved at first use.
+# model in place; apply_visual_shift first restores the values save_visuals took.
 
 
 @dataclass(frozen=True)
@@ -165,32 +165,28 @@ CAMERA_DPOS = np.array([0.03, -0.03, 0.02])  # metres, in the world frame
 CAMERA_YAW_DEG = 3.0  # extra rotation about the world z axis
 
 
-_SAVED: dict[int, dict] = {}  # id(model) -> the model's original visual parameters
-
-
-def _saved(model) -> dict:
-    saved = _SAVED.get(id(model))
-    if saved is None:
-        saved = {
-            "light_diffuse": model.light_diffuse.copy(),
-            "light_dir": model.light_dir.copy(),
-            "headlight": model.vis.headlight.diffuse.copy(),
-            "headlight_ambient": model.vis.headlight.ambient.copy(),
-            "mat_rgba": model.mat_rgba.copy(),
-            "cam_pos": model.cam_pos.copy(),
-            "cam_quat": model.cam_quat.copy(),
-        }
-        _SAVED[id(model)] = saved
-    return saved
+def save_visuals(model) -> dict:
+    """The model's visual parameters that the shifts edit (taken once, before any shift)."""
+    return {
+        "light_diffuse": model.light_diffuse.copy(),
+        "light_dir": model.light_dir.copy(),
+        "headlight": model.vis.headlight.diffuse.copy(),
+        "headlight_ambient": model.vis.headlight.ambient.copy(),
+        "mat_rgba": model.mat_rgba.copy(),
+        "cam_pos": model.cam_pos.copy(),
+        "cam_quat": model.cam_quat.copy(),
+    }
 
 
 def _mat_id(model, name: str) -> int:
     return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, name)
 
 
-def apply_visual_shift(model, shift: VisualShift, camera: str = CAMERA) -> None:
-    """Sets the model's lights/materials/camera to the defaults, then applies `shift`."""
-    s = _saved(model)
+def apply_visual_shift(model, shift: VisualShift, defaults: dict, camera: str = CAMERA) -> None:
+    """Sets the model's lights/materials/camera to `defaults` (save_visuals of this model), then applies `shift`."""
+    s = defaults
+    if s["mat_rgba"].shape != model.mat_rgba.shape or s["cam_pos"].shape != model.cam_pos.shape:
+        raise SimError("apply_visual_shift: `defaults` were saved from another model")
     model.light_diffuse[:] = s["light_diffuse"]
     model.light_dir[:] = s["light_dir"]
     model.vis.headlight.diffuse[:] = s["headlight"]
@@ -269,10 +265,11 @@ class EpisodeEnv:
         self.shift = shift
         self.max_steps = int(self.env.max_path_length)
         self.renderer = CameraRenderer(self.env.model, size=size)
+        self._visual_defaults = save_visuals(self.env.model)
 
     def reset(self, layout_task) -> tuple[np.ndarray, np.ndarray]:
         self.env.set_task(layout_task)
-        apply_visual_shift(self.env.model, self.shift)
+        apply_visual_shift(self.env.model, self.shift, self._visual_defaults)
         obs, _ = self.env.reset()
         return self.renderer.render(self.env.data), obs
 

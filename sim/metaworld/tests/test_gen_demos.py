@@ -170,3 +170,12 @@ def test_visual_shifts_change_pixels_and_restore():
     np.testing.assert_array_equal(imgs["none"][1], base)
     with pytest.raises(simlib.SimError):
         simlib.VisualShift.parse("fog")
+
+
+def test_visual_defaults_belong_to_their_model():
+    a, b = simlib.make_env("reach-v3"), simlib.make_env("window-open-v3")  # different material counts
+    assert a.model.nmat != b.model.nmat
+    with pytest.raises(simlib.SimError):
+        simlib.apply_visual_shift(b.model, simlib.VisualShift(table_color=True), simlib.save_visuals(a.model))
+    a.close()
+    b.close()
