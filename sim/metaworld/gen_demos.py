@@ -103,6 +103,60 @@ def fill_seeds(train_seed: int, eval_seed: int):
         k += 1
 
 
+def generate_task(job) -> tuple[dict, list[dict]]:
+    """Runs one task's expert until `episodes` successes (or `max_attempts`); returns (report, episodes).
+
+    Picklable in and out, so that --workers can run tasks in separate processes.
+    """
+    task, instruction, episodes, train_seed, eval_seed, max_attempts, progress = job
+    warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+    t0 = time.perf_counter()
+    env = simlib.EpisodeEnv(task)
+    policy = simlib.expert_policy(task)
+    kept, tried, frames, render_s = [], 0, 0, 0.0
+    sources, failures = [], []
+    for seed in fill_seeds(train_seed, eval_seed):
+        for li, layout in enumerate(simlib.layouts(task, seed)):
+            if len(kept) >= episodes or tried >= max_attempts:
+                break
+            # Pass 1 without rendering (physics only, fast): failed layouts cost no frames.
+            # Expert and simulator are deterministic, so pass 2 replays the same episode.
+            probe = run_expert_episode(env, policy, layout, record=False)
+            tried += 1
+            if not probe["success"]:
+                failures.append({"seed": seed, "layout": li, "steps": probe["steps"]})
+                continue
+            ep = run_expert_episode(env, policy, layout)
+            render_s += ep["render_s"]
+            if not ep["success"] or ep["steps"] != probe["steps"]:
+                raise RuntimeError(f"{task} seed {seed} layout {li}: expert replay was not deterministic")
+            kept.append(ep)
+            if progress and len(kept) % 10 == 0:
+                print(f"  {task}: {len(kept)}/{episodes} demos ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+            frames += ep["steps"]
+            sources.append({"seed": seed, "layout": li, "steps": ep["steps"]})
+        if len(kept) >= episodes or tried >= max_attempts:
+            break
+    env.close()
+    steps = [e["steps"] for e in kept]
+    report = {
+        "task": task,
+        "instruction": instruction,
+        "kept": len(kept),
+        "attempts": tried,
+        "expert_success_rate": len(kept) / tried if tried else 0.0,
+        "failures": failures,
+        "steps_mean": float(np.mean(steps)) if steps else 0.0,
+        "steps_min": int(min(steps)) if steps else 0,
+        "steps_max": int(max(steps)) if steps else 0,
+        "frames": frames,
+        "seconds": round(time.perf_counter() - t0, 2),
+        "render_ms_per_frame": round(1000 * render_s / max(1, frames - len(kept)), 3),
+        "episodes": sources,
+    }
+    return report, [{k: e[k] for k in ("images", "state", "env_state", "action")} for e in kept]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", default=None, help="comma-separated Meta-World v3 tasks, 'all', or omit for the 10-task suite")
@@ -113,6 +167,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-attempts", type=int, default=200, help="give up on a task after this many episodes")
     ap.add_argument("--crf", type=int, default=23, help="h264 quality (LeRobot's default is 30; lower is better)")
     ap.add_argument("--gop", type=int, default=2, help="keyframe interval (LeRobot's default g=2: fast seeking)")
+    ap.add_argument("--workers", type=int, default=1, help="tasks generated in parallel processes (default 1)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     if args.seed == args.eval_seed:
@@ -146,66 +201,43 @@ def main(argv=None) -> int:
         "tasks": {},
     }
     t_all = time.perf_counter()
-    total_frames = 0
-    for task, instruction in tasks:
-        t0 = time.perf_counter()
-        env = simlib.EpisodeEnv(task)
-        policy = simlib.expert_policy(task)
-        kept, tried, steps, frames, render_s, sources, failures = 0, 0, [], 0, 0.0, [], []
-        for seed in fill_seeds(args.seed, args.eval_seed):
-            for li, layout in enumerate(simlib.layouts(task, seed)):
-                if kept >= args.episodes or tried >= args.max_attempts:
-                    break
-                # Pass 1 without rendering (physics only, fast): failed layouts cost no frames.
-                # Expert and simulator are deterministic, so pass 2 replays the same episode.
-                probe = run_expert_episode(env, policy, layout, record=False)
-                tried += 1
-                if not probe["success"]:
-                    failures.append({"seed": seed, "layout": li, "steps": probe["steps"]})
-                    continue
-                ep = run_expert_episode(env, policy, layout)
-                render_s += ep["render_s"]
-                if not ep["success"] or ep["steps"] != probe["steps"]:
-                    raise RuntimeError(f"{task} seed {seed} layout {li}: expert replay was not deterministic")
-                ei = writer.add_episode(
-                    columns={
-                        "observation.state": ep["state"],
-                        "observation.environment_state": ep["env_state"],
-                        "action": ep["action"],
-                    },
-                    videos={"observation.image": ep["images"]},
-                    task=instruction,
-                )
-                kept += 1
-                steps.append(ep["steps"])
-                frames += ep["steps"]
-                sources.append({"episode_index": ei, "seed": seed, "layout": li})
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix_str(task)
-                else:
-                    print(f"{task}: {kept}/{args.episodes} demos", flush=True)
-            if kept >= args.episodes or tried >= args.max_attempts:
-                break
-        env.close()
-        dt = time.perf_counter() - t0
-        total_frames += frames
-        report["tasks"][task] = {
-            "instruction": instruction,
-            "kept": kept,
-            "attempts": tried,
-            "expert_success_rate": kept / tried if tried else 0.0,
-            "failures": failures,
-            "steps_mean": float(np.mean(steps)) if steps else 0.0,
-            "steps_min": int(min(steps)) if steps else 0,
-            "steps_max": int(max(steps)) if steps else 0,
-            "frames": frames,
-            "seconds": round(dt, 2),
-            "render_ms_per_frame": round(1000 * render_s / max(1, frames - kept), 3),
-            "episodes": sources,
-        }
-        if kept < args.episodes:
-            print(f"warning: {task}: only {kept}/{args.episodes} successful demos in {tried} attempts", file=sys.stderr)
+    jobs = [
+        (task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, not args.no_progress)
+        for task, instr in tasks
+    ]
+    if args.workers > 1:
+        import multiprocessing as mp
+
+        # spawn: every worker makes its own EGL context (none exists in this process).
+        pool = mp.get_context("spawn").Pool(min(args.workers, len(jobs)))
+        results = pool.imap(generate_task, jobs)
+    else:
+        pool, results = None, map(generate_task, jobs)
+    for task_report, episodes in results:
+        task = task_report.pop("task")
+        for ep, src in zip(episodes, task_report["episodes"]):
+            src["episode_index"] = writer.add_episode(
+                columns={
+                    "observation.state": ep["state"],
+                    "observation.environment_state": ep["env_state"],
+                    "action": ep["action"],
+                },
+                videos={"observation.image": ep["images"]},
+                task=task_report["instruction"],
+            )
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(task)
+        del episodes
+        report["tasks"][task] = task_report
+        if bar is None:
+            print(f"{task}: {task_report['kept']} demos", flush=True)
+        if task_report["kept"] < args.episodes:
+            print(f"warning: {task}: only {task_report['kept']}/{args.episodes} successful demos in "
+                  f"{task_report['attempts']} attempts", file=sys.stderr)
+    if pool is not None:
+        pool.close()
+        pool.join()
     if bar is not None:
         bar.close()
     try:
@@ -213,6 +245,7 @@ def main(argv=None) -> int:
     except DatasetWriteError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+    report["workers"] = args.workers
     report["total_episodes"] = info["total_episodes"]
     report["total_frames"] = info["total_frames"]
     report["seconds"] = round(time.perf_counter() - t_all, 2)
