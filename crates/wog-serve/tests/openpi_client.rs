@@ -54,11 +54,7 @@ async fn unmodified_openpi_client_drives_the_server() {
     let server = common::start(cfg, backend).await;
     let port = server.local_addr().port().to_string();
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/openpi_client_check.py");
-    let out = tokio::task::spawn_blocking(move || {
-        run_python(&[script.to_str().unwrap(), &port, "k3y"])
-    })
-    .await
-    .unwrap();
+    let out = tokio::task::spawn_blocking(move || run_python(&[script.to_str().unwrap(), &port, "k3y"])).await.unwrap();
     assert!(out.contains("ALL OK"), "{out}");
     println!("{out}");
     server.shutdown().await.unwrap();
