@@ -1,0 +1,2 @@
+#pragma once
+// Intentionally empty: see ../README.md (only declarations ProcessGroupGloo.hpp needs).
