@@ -57,7 +57,7 @@ fn bench_steps(pg: &ProcessGroup) -> Res<StepTimes> {
     let root = vs.root();
     let blocks: Vec<(LayerNorm, Mlp)> = (0..BLOCKS)
         .map(|i| {
-            let p = &root / format!("blocks.{i}");
+            let p = &(&root / "blocks") / i;
             (LayerNorm::new(&p / "norm", DIM, 1e-5), Mlp::new(&p / "mlp", DIM, HIDDEN, Activation::Gelu))
         })
         .collect();
@@ -99,19 +99,22 @@ fn bench_steps(pg: &ProcessGroup) -> Res<StepTimes> {
 fn worker() -> Res<()> {
     let pg = ProcessGroup::from_env()?;
     let mut lines = Vec::new();
-    for (label, bytes, iters) in [
-        ("1 MiB", MIB, 30),
-        ("16 MiB", 16 * MIB, 10),
-        ("64 MiB", 64 * MIB, 6),
-        ("CPU preset, 20M f32 params (76.3 MiB)", PRESET_PARAMS * 4, 6),
-    ] {
-        let t = bench_all_reduce(&pg, bytes, iters)?;
-        let algbw = bytes as f64 / t / 1e9;
-        let n = pg.world_size() as f64;
-        lines.push(format!("AR|{label}|{:.2}|{algbw:.2}|{:.2}", t * 1e3, algbw * 2.0 * (n - 1.0) / n));
+    if pg.world_size() > 1 {
+        for (label, bytes, iters) in [
+            ("1 MiB", MIB, 30),
+            ("16 MiB", 16 * MIB, 10),
+            ("64 MiB", 64 * MIB, 6),
+            ("CPU preset, 20M f32 params (76.3 MiB)", PRESET_PARAMS * 4, 6),
+        ] {
+            let t = bench_all_reduce(&pg, bytes, iters)?;
+            let algbw = bytes as f64 / t / 1e9;
+            let n = pg.world_size() as f64;
+            lines.push(format!("AR|{label}|{:.2}|{algbw:.2}|{:.2}", t * 1e3, algbw * 2.0 * (n - 1.0) / n));
+        }
     }
     let st = bench_steps(&pg)?;
-    lines.push(format!("STEP|{}|{:.2}|{:.2}|{}", pg.world_size(), st.step * 1e3, st.reduce * 1e3, st.params));
+    let threads = std::env::var("OMP_NUM_THREADS").unwrap_or_default();
+    lines.push(format!("STEP|{}|{threads}|{:.2}|{:.2}|{}", pg.world_size(), st.step * 1e3, st.reduce * 1e3, st.params));
     if pg.is_main() {
         let out = std::env::var("WOG_DIST_BENCH_OUT")?;
         std::fs::write(out, lines.join("\n"))?;
@@ -120,63 +123,84 @@ fn worker() -> Res<()> {
     Ok(())
 }
 
-fn driver(nproc: usize, out: PathBuf) -> Res<()> {
-    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    wog_nn::set_num_threads(threads);
-    eprintln!("1 rank, {threads} threads: step time");
-    let one = bench_steps(&ProcessGroup::single())?;
-    let tmp = std::env::temp_dir().join(format!("wog-dist-bench-{}.txt", std::process::id()));
+/// Launches `nproc` ranks of this binary with `threads` intra-op threads each; returns their report lines.
+fn run_ranks(nproc: usize, threads: usize) -> Res<String> {
+    let tmp = std::env::temp_dir().join(format!("wog-dist-bench-{}-{nproc}-{threads}.txt", std::process::id()));
     let mut opts = LaunchOptions::new(nproc);
     opts.env.push(("WOG_DIST_BENCH_OUT".into(), tmp.display().to_string()));
     opts.env.push(("WOG_DIST_BACKEND".into(), "gloo".into()));
-    eprintln!("{nproc} ranks: all-reduce bandwidth and step time");
-    let exe = std::env::current_exe()?;
-    launch_local_with(&opts, &exe, &[] as &[&str])?;
+    opts.env.push(("OMP_NUM_THREADS".into(), threads.to_string()));
+    eprintln!("{nproc} rank(s) x {threads} thread(s)");
+    launch_local_with(&opts, std::env::current_exe()?, &[] as &[&str])?;
     let text = std::fs::read_to_string(&tmp)?;
     let _ = std::fs::remove_file(&tmp);
-    let omp = (threads / nproc).max(1);
+    Ok(text)
+}
+
+fn driver(nproc: usize, out: PathBuf) -> Res<()> {
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let load = load.split_whitespace().next().unwrap_or("?").to_string();
+    let mut runs = Vec::new();
+    let mut single_threads = vec![cores];
+    if cores / nproc.max(1) != cores {
+        single_threads.push((cores / nproc).max(1));
+    }
+    for t in single_threads {
+        runs.push(run_ranks(1, t)?);
+    }
+    let multi = run_ranks(nproc, (cores / nproc).max(1))?;
+    runs.push(multi.clone());
     let mut md = String::new();
     md += "# wog-dist: c10d (Gloo) data parallelism on one machine\n\n";
-    md += "Machine: 2-core CPU, no GPU. Date: 2026-12-13. Backend: libtorch 2.13 c10d ProcessGroupGloo over \
-           127.0.0.1 (TCPStore rendezvous), through crates/wog-dist's C++ shim.\n\n";
     md += &format!(
-        "Command: `cargo run --release -p wog-dist --bin wog-dist-bench -- --nproc {nproc} --out {}`\n\n",
+        "Machine: 2-core CPU, no GPU (load average {load} when the run started: other jobs shared the cores). \
+         Date: 2026-12-13. Backend: libtorch 2.13 c10d ProcessGroupGloo over 127.0.0.1 (TCPStore rendezvous), \
+         through crates/wog-dist's C++ shim; every configuration runs as separate processes under `launch_local`.\n\n"
+    );
+    md += &format!(
+        "Command: `cargo run -p wog-dist --bin wog-dist-bench -- --nproc {nproc} --out {}` (dev profile: \
+         dependencies at opt-level 3; the work is in libtorch)\n\n",
         out.display()
     );
     md += &format!("## All-reduce (sum, f32, in place), {nproc} ranks, median\n\n");
     md += "| buffer | time (ms) | algbw (GB/s) | busbw (GB/s) |\n|---|---:|---:|---:|\n";
-    let mut step_n = None;
-    for line in text.lines() {
+    for line in multi.lines() {
         let f: Vec<&str> = line.split('|').collect();
-        match f.first() {
-            Some(&"AR") => md += &format!("| {} | {} | {} | {} |\n", f[1], f[2], f[3], f[4]),
-            Some(&"STEP") => step_n = Some((f[2].to_string(), f[3].to_string(), f[4].to_string())),
-            _ => {}
+        if f.first() == Some(&"AR") {
+            md += &format!("| {} | {} | {} | {} |\n", f[1], f[2], f[3], f[4]);
         }
     }
     md += "\nalgbw = bytes / time; busbw = algbw x 2(n-1)/n (the ring-equivalent traffic per rank).\n\n";
-    let (n_step, n_red, params) = step_n.ok_or("workers reported no step time")?;
+    let mut table = String::new();
+    let mut params = String::new();
+    for text in &runs {
+        for line in text.lines() {
+            let f: Vec<&str> = line.split('|').collect();
+            if f.first() == Some(&"STEP") {
+                let (n, t, step, red) = (f[1], f[2], f[3], f[4]);
+                params = f[5].to_string();
+                let world: i64 = n.parse()?;
+                let ms: f64 = step.parse()?;
+                let red = if world == 1 { "0 (no-op)".to_string() } else { red.to_string() };
+                table += &format!(
+                    "| {n} | {t} | {} | {step} | {red} | {:.0} |\n",
+                    GLOBAL_BATCH / world,
+                    GLOBAL_BATCH as f64 / (ms / 1e3)
+                );
+            }
+        }
+    }
     md += &format!(
-        "## Step time: {BLOCKS} x (LayerNorm + MLP {DIM}-{HIDDEN}-{DIM}), {params} params, global batch {GLOBAL_BATCH}, \
-         SGD, median of {STEPS} steps\n\n"
+        "## Step time: {BLOCKS} x (LayerNorm + MLP {DIM}-{HIDDEN}-{DIM}) residual, {params} params, global batch \
+         {GLOBAL_BATCH}, SGD, median of {STEPS} steps\n\n"
     );
     md += "| ranks | threads / rank | per-rank batch | step (ms) | of which gradient all-reduce (ms) | samples/s |\n";
     md += "|---:|---:|---:|---:|---:|---:|\n";
-    md += &format!(
-        "| 1 | {threads} | {GLOBAL_BATCH} | {:.2} | {:.2} (no-op) | {:.0} |\n",
-        one.step * 1e3,
-        one.reduce * 1e3,
-        GLOBAL_BATCH as f64 / one.step
-    );
-    let n_ms: f64 = n_step.parse()?;
-    md += &format!(
-        "| {nproc} | {omp} | {} | {n_step} | {n_red} | {:.0} |\n",
-        GLOBAL_BATCH / nproc as i64,
-        GLOBAL_BATCH as f64 / (n_ms / 1e3)
-    );
-    md += "\nOn 2 cores, N ranks split the same cores (OMP_NUM_THREADS = cores / N), so data parallelism here \
-           measures the overhead of the collectives, not a speed-up; the speed-up comes with one GPU or node per \
-           rank (NCCL path, not measured: no GPU was lent to this task).\n";
+    md += &table;
+    md += "\nOn 2 cores, N ranks share the same cores, so this measures the cost of the collectives, not a \
+           speed-up; the speed-up comes with one GPU or node per rank (the NCCL path, not measured: no GPU was \
+           lent to this task).\n";
     std::fs::create_dir_all(out.parent().unwrap_or(std::path::Path::new(".")))?;
     std::fs::File::create(&out)?.write_all(md.as_bytes())?;
     println!("{md}");
