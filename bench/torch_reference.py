@@ -456,19 +456,21 @@ def prompt_ids(cfg, b, instruction):
 
 
 def make_batch(cfg, b):
-    s, h, nf = cfg["vlm"]["image_size"], cfg["head"], cfg["future"].get("num_frames", 4)
+    """Random inputs of the preset's shapes; every action step supervised (weight = action_mask * has_actions)."""
+    s, nf, hz = cfg["vlm"]["image_size"], cfg["future"].get("num_frames", 4), cfg["head"].get("horizon", 16)
     ids, mask = prompt_ids(cfg, b, "push the red block to the goal and then return to the start")
     return {"images": torch.rand(b, 3, s, s), "future": torch.rand(b, nf, 3, s, s), "ids": ids, "mask": mask,
-            "actions": torch.randn(b, h.get("horizon", 16), h["action_dim"]), "weight": torch.ones(b, h.get("horizon", 16))}
+            "actions": torch.randn(b, hz, cfg["head"]["action_dim"]), "weight": torch.ones(b, hz)}
 
 
-def median_ms(fn, warmup, n):
-    """Median wall time of `fn` in ms over `n` calls after `warmup` untimed ones."""
+def median_ms(fn, warmup, n, mins):
+    """Median wall time of `fn` in ms over `n` calls after `warmup` untimed ones (the fastest is appended to `mins`)."""
     ts = []
     for _ in range(warmup + n):
         t0 = time.perf_counter()
         fn()
         ts.append((time.perf_counter() - t0) * 1e3)
+    mins.append(round(min(ts[warmup:]), 3))
     return round(statistics.median(ts[warmup:]), 3)
 
 
@@ -502,7 +504,7 @@ def main():
     params = policy.param_counts()
     for k, v in params.items():
         print(f"params {k:22s} {v:>14,d}", file=sys.stderr)
-    batch, train, train2, infer = make_batch(cfg, a.batch), {}, {}, {}
+    batch, train, train2, infer, mins = make_batch(cfg, a.batch), {}, {}, {}, {}
     image, (ids1, mask1) = torch.rand(1, 3, policy.image_size, policy.image_size), prompt_ids(cfg, 1, "push the block")
     horizon, adim = cfg["head"].get("horizon", 16), cfg["head"]["action_dim"]
     assert policy.act(image, ids1, mask1).shape == (1, horizon, adim)
@@ -526,7 +528,7 @@ def main():
                 opt.step()
                 losses.append(loss.item())
 
-            res[dt] = median_ms(step, a.warmup, a.steps)
+            res[dt] = median_ms(step, a.warmup, a.steps, mins.setdefault(f"train_stage{stage}", {}).setdefault(dt, []))
             if not all(math.isfinite(x) for x in losses):
                 sys.exit(f"stage {stage} {dt}: non-finite loss {losses}")
             print(f"train stage {stage} {dt}: {res[dt]:.1f} ms/step (batch {a.batch}), "
@@ -536,13 +538,14 @@ def main():
             with ctx():
                 policy.act(image, ids1, mask1)
 
-        infer[dt] = median_ms(chunk, a.warmup, a.steps)
+        infer[dt] = median_ms(chunk, a.warmup, a.steps, mins.setdefault("infer", {}).setdefault(dt, []))
         print(f"infer {dt}: {infer[dt]:.1f} ms per {horizon}-step chunk (batch 1)", file=sys.stderr)
     seq = policy.vision[0](image).shape[1] + ids1.shape[1] + 1
     print(json.dumps({"impl": "pytorch", "preset": name, "batch": a.batch, "steps": a.steps, "threads": a.threads,
                       "seq_len": seq, "torch": torch.__version__, "loadavg_1m": [round(load0, 2),
                                                                                  round(os.getloadavg()[0], 2)],
-                      "train_step_ms": train, "train_step_stage2_ms": train2, "infer_ms": infer, "params": params}))
+                      "train_step_ms": train, "train_step_stage2_ms": train2, "infer_ms": infer,
+                      "min_ms": {k: {d: v[0] for d, v in m.items()} for k, m in mins.items()}, "params": params}))
 
 
 if __name__ == "__main__":
