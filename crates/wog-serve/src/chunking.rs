@@ -208,7 +208,7 @@ mod tests {
             last = e.ensemble(chunk(&refs)).unwrap();
         }
         // Computed with CogACT's AdaptiveEnsembler (numpy, copied verbatim into the check script).
-        let want = [0.40066544, -0.24013919, -1.05350875];
+        let want: [f32; 3] = [0.400_665_4, -0.240_139_2, -1.053_508_8];
         for (a, w) in last.iter().zip(want) {
             assert!((a - w).abs() < 1e-5, "{last:?} vs {want:?}");
         }

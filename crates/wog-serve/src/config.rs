@@ -28,6 +28,8 @@ pub struct ServeConfig {
     pub max_connections: usize,
     /// Requests queued for the inference worker before new ones are refused as overloaded.
     pub queue_capacity: usize,
+    /// Tokio I/O threads used by [`crate::serve_blocking`] (inference has its own thread). 1 measured best on 2 cores.
+    pub io_threads: usize,
 }
 
 impl Default for ServeConfig {
@@ -45,6 +47,7 @@ impl Default for ServeConfig {
             default_prompt: None,
             max_connections: 256,
             queue_capacity: 1024,
+            io_threads: 1,
         }
     }
 }

@@ -29,5 +29,5 @@ pub use protocol::{
     decode_observation, decode_reply, encode_metadata, encode_observation, encode_reply, ActionChunk, ImageU8,
     MetaValue, Observation, Reply, ReplyTiming, ServerMetadata,
 };
-pub use server::{bind, serve, BoundServer, ServerHandle};
+pub use server::{bind, serve, serve_blocking, BoundServer, ServerHandle};
 pub use worker::PolicyBackend;

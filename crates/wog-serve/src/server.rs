@@ -74,6 +74,17 @@ pub async fn serve(cfg: ServeConfig, backend: Arc<dyn PolicyBackend>) -> Result<
     bind(cfg, backend).await?.run().await
 }
 
+/// Builds a tokio runtime with `cfg.io_threads` I/O threads and serves forever (for binaries without tokio).
+pub fn serve_blocking(cfg: ServeConfig, backend: Arc<dyn PolicyBackend>) -> Result<(), ServeError> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(cfg.io_threads.max(1))
+        .thread_name("wog-serve-io")
+        .enable_all()
+        .build()
+        .map_err(|e| ServeError::Config(format!("cannot start the tokio runtime: {e}")))?;
+    rt.block_on(serve(cfg, backend))
+}
+
 impl BoundServer {
     pub fn local_addr(&self) -> SocketAddr {
         self.addr

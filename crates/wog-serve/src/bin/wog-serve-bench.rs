@@ -123,19 +123,14 @@ fn server(args: &[String]) -> Result<(), String> {
         port: arg(args, "--port", 8000)?,
         max_batch: arg(args, "--max-batch", 1)?,
         batch_timeout_ms: arg(args, "--batch-timeout-ms", 2)?,
+        io_threads: arg(args, "--io-threads", 1)?,
         ..ServeConfig::default()
     };
     let backend = DeterministicBackend {
         batch_delay: Duration::from_micros((arg::<f64>(args, "--delay-ms", 0.0)? * 1e3) as u64),
         ..DeterministicBackend::new(arg(args, "--horizon", 16)?, arg(args, "--action-dim", 7)?)
     };
-    let threads: usize = arg(args, "--io-threads", 1)?;
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(threads)
-        .enable_all()
-        .build()
-        .map_err(|e| e.to_string())?;
-    rt.block_on(wog_serve::serve(cfg, Arc::new(backend))).map_err(|e| e.to_string())
+    wog_serve::serve_blocking(cfg, Arc::new(backend)).map_err(|e| e.to_string())
 }
 
 /// CPU cost of the protocol alone: decode one request + encode one reply, in-process, no sockets.
