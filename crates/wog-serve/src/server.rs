@@ -35,6 +35,7 @@ pub struct BoundServer {
     addr: SocketAddr,
     cfg: Arc<ServeConfig>,
     backend: Arc<dyn PolicyBackend>,
+    metadata: Arc<Vec<u8>>,
 }
 
 /// A server running on the tokio runtime; dropping the handle does not stop it, [`ServerHandle::shutdown`] does.
@@ -58,15 +59,20 @@ impl ServerHandle {
     }
 }
 
-/// Binds `cfg.host:cfg.port` (port 0: a free one).
-pub async fn bind(cfg: ServeConfig, backend: Arc<dyn PolicyBackend>) -> Result<BoundServer, ServeError> {
+/// Binds `cfg.host:cfg.port` (port 0: a free one). `expected_image` / `expected_state_dim` left at `None` take the
+/// backend metadata's `image_size` / `state_dim`.
+pub async fn bind(mut cfg: ServeConfig, backend: Arc<dyn PolicyBackend>) -> Result<BoundServer, ServeError> {
+    let meta = backend.metadata();
+    cfg.expected_image = cfg.expected_image.or(meta.image_size);
+    cfg.expected_state_dim = cfg.expected_state_dim.or(meta.state_dim);
     if cfg.max_batch == 0 || cfg.max_connections == 0 || cfg.max_frame_bytes == 0 {
         return Err(ServeError::Config("max_batch, max_connections and max_frame_bytes must be >= 1".into()));
     }
     let want = format!("{}:{}", cfg.host, cfg.port);
     let listener = TcpListener::bind(&want).await.map_err(|source| ServeError::Bind { addr: want.clone(), source })?;
     let addr = listener.local_addr().map_err(|source| ServeError::Bind { addr: want, source })?;
-    Ok(BoundServer { listener, addr, cfg: Arc::new(cfg), backend })
+    let metadata = Arc::new(encode_metadata(&meta));
+    Ok(BoundServer { listener, addr, cfg: Arc::new(cfg), backend, metadata })
 }
 
 /// Binds and serves forever.
@@ -110,7 +116,7 @@ impl BoundServer {
         let capacity = cfg.queue_capacity.max(cfg.max_connections);
         let batch_timeout = Duration::from_millis(cfg.batch_timeout_ms);
         let queue = InferenceQueue::start(self.backend.clone(), cfg.max_batch, batch_timeout, capacity);
-        let metadata: Arc<Vec<u8>> = Arc::new(encode_metadata(&self.backend.metadata()));
+        let metadata = self.metadata;
         let permits = Arc::new(Semaphore::new(cfg.max_connections));
         tracing::info!("wog-serve listening on ws://{} (max_batch {})", self.addr, cfg.max_batch);
         loop {

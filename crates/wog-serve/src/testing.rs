@@ -31,6 +31,8 @@ pub struct DeterministicBackend {
     pub per_item_delay: Duration,
     /// A request with exactly this prompt gets an error (tests the error path end to end).
     pub fail_prompt: Option<String>,
+    /// Announced as metadata `image_size` (the server then enforces it unless configured otherwise).
+    pub image_size: Option<(usize, usize)>,
     /// Size of every `infer_batch` call made, in order.
     pub batch_sizes: Mutex<Vec<usize>>,
 }
@@ -43,6 +45,7 @@ impl DeterministicBackend {
             batch_delay: Duration::ZERO,
             per_item_delay: Duration::ZERO,
             fail_prompt: Some("__fail__".into()),
+            image_size: None,
             batch_sizes: Mutex::new(Vec::new()),
         }
     }
@@ -73,7 +76,7 @@ impl PolicyBackend for DeterministicBackend {
             action_dim: self.action_dim,
             action_horizon: self.horizon,
             norm_key: Some("test".into()),
-            image_size: None,
+            image_size: self.image_size,
             state_dim: None,
             extras: vec![("backend".into(), MetaValue::Str("deterministic".into()))],
         }

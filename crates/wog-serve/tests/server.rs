@@ -44,6 +44,23 @@ async fn metadata_then_correct_replies() {
     server.shutdown().await.unwrap();
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metadata_image_size_is_enforced_by_default() {
+    let backend = Arc::new(DeterministicBackend { image_size: Some((24, 24)), ..DeterministicBackend::new(16, 7) });
+    let server = start(ServeConfig::default(), backend.clone()).await;
+    let (mut ws, meta) = connect_meta(server.local_addr()).await;
+    let m = msgpack::decode(&meta).unwrap();
+    assert_eq!(
+        m.get_any("image_size"),
+        Some(&msgpack::Value::Array(vec![msgpack::Value::Int(24), msgpack::Value::Int(24)]))
+    );
+    let o = obs(1, 24, false);
+    assert_eq!(infer(&mut ws, &o).await.actions, backend.expected(&o));
+    let line = expect_error(&mut ws, encode_observation(&obs(1, 32, false))).await;
+    assert!(line.contains("expected image size 24x24 (HxW), got 32x32"), "{line}");
+    server.shutdown().await.unwrap();
+}
+
 async fn http_get(addr: std::net::SocketAddr, path: &str) -> String {
     let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
     s.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes()).await.unwrap();
