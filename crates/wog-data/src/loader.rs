@@ -1,0 +1,362 @@
+//! The prefetching loader: worker threads build batches off the training thread. Batch b is a pure function of
+//! (seed, b): its RNG is ChaCha8 seeded with `seed` on stream `b`, so the batch sequence does not depend on the
+//! number of workers or their timing, and resuming at a position reproduces the uninterrupted run exactly.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::augment::Augment;
+use crate::cache::FeatureCache;
+use crate::error::{file_err, input_err, Result};
+use crate::lerobot::LeRobotDataset;
+use crate::mixture::{ActionTransform, MixMode, Mixture};
+use crate::norm::{FeatureStats, NormStats};
+use crate::sample::{build_sample, SampleSpec};
+
+/// One dataset of the mix, opened.
+pub struct Source {
+    pub name: String,
+    pub dataset: Arc<LeRobotDataset>,
+    pub spec: SampleSpec,
+    pub has_actions: bool,
+    pub transform: ActionTransform,
+    /// The dataset's own action statistics (None: actions are not normalised).
+    pub stats: Option<FeatureStats>,
+    /// Future-frame features from a frozen encoder (then future frames are not decoded).
+    pub cache: Option<Arc<FeatureCache>>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LoaderConfig {
+    pub batch_size: usize,
+    pub workers: usize,
+    /// Batches buffered ahead of the consumer.
+    pub prefetch: usize,
+    pub seed: u64,
+    pub augment: Augment,
+}
+
+impl Default for LoaderConfig {
+    fn default() -> Self {
+        Self { batch_size: 8, workers: 2, prefetch: 4, seed: 0, augment: Augment::default() }
+    }
+}
+
+/// Where the loader is: enough to resume exactly.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LoaderState {
+    pub seed: u64,
+    /// Index of the next batch `next_batch` returns.
+    pub position: u64,
+}
+
+/// Stacked samples, plain CPU buffers.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Batch {
+    pub index: u64,
+    pub batch_size: usize,
+    pub height: usize,
+    pub width: usize,
+    pub horizon: usize,
+    pub action_dim: usize,
+    pub num_future: usize,
+    /// [B, H, W, 3] u8
+    pub images: Vec<u8>,
+    pub instructions: Vec<String>,
+    /// [B, horizon, action_dim] f32, normalised
+    pub actions: Vec<f32>,
+    /// [B, horizon]
+    pub action_mask: Vec<bool>,
+    /// [B]
+    pub has_actions: Vec<bool>,
+    /// [B, F, H, W, 3] u8 (empty when every source has a feature cache)
+    pub future: Vec<u8>,
+    /// [B, F, tokens, feat_dim] f32 from the feature cache (empty without one)
+    pub future_features: Vec<f32>,
+    /// (tokens, feat_dim) of `future_features`
+    pub feature_shape: (usize, usize),
+    /// [B, F]
+    pub future_clamped: Vec<bool>,
+    /// [B] index of the source dataset
+    pub dataset_ids: Vec<usize>,
+    /// [B] (episode, t)
+    pub positions: Vec<(usize, usize)>,
+}
+
+struct Shared {
+    sources: Vec<Source>,
+    probs: Vec<f64>,
+    cumulative: Vec<f64>,
+    cfg: LoaderConfig,
+}
+
+impl Shared {
+    fn pick<R: Rng>(&self, rng: &mut R) -> usize {
+        let u: f64 = rng.gen();
+        self.cumulative.partition_point(|c| *c <= u).min(self.probs.len() - 1)
+    }
+
+    fn batch(&self, b: u64) -> Result<Batch> {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed);
+        rng.set_stream(b);
+        let bs = self.cfg.batch_size;
+        let mut out: Option<Batch> = None;
+        for _ in 0..bs {
+            let si = self.pick(&mut rng);
+            let src = &self.sources[si];
+            let ds = &src.dataset;
+            let g = rng.gen_range(0..ds.num_frames());
+            let ep = ds.episodes().partition_point(|e| e.to <= g);
+            let t = g - ds.episode(ep).from;
+            let mut spec = src.spec.clone();
+            spec.decode_future = src.cache.is_none();
+            let mut s = build_sample(ds, &src.name, ep, t, &spec, src.stats.as_ref(), &src.transform, src.has_actions)?;
+            if self.cfg.augment.enabled {
+                let d = self.cfg.augment.draw(&mut rng);
+                s.image = d.apply(&s.image);
+                if self.cfg.augment.apply_to_future {
+                    s.future = s.future.iter().map(|f| d.apply(f)).collect();
+                }
+            }
+            let o = out.get_or_insert_with(|| Batch {
+                index: b,
+                batch_size: bs,
+                height: s.image.height,
+                width: s.image.width,
+                horizon: spec.horizon,
+                action_dim: s.action_dim,
+                num_future: spec.num_future,
+                images: Vec::new(),
+                instructions: Vec::new(),
+                actions: Vec::new(),
+                action_mask: Vec::new(),
+                has_actions: Vec::new(),
+                future: Vec::new(),
+                future_features: Vec::new(),
+                feature_shape: src.cache.as_ref().map_or((0, 0), |c| (c.meta.tokens, c.meta.dim)),
+                future_clamped: Vec::new(),
+                dataset_ids: Vec::new(),
+                positions: Vec::new(),
+            });
+            if (s.image.height, s.image.width) != (o.height, o.width) {
+                return Err(input_err(format!(
+                    "{}: images are {}x{}, the batch's are {}x{}: set sample.image_size",
+                    src.name, s.image.height, s.image.width, o.height, o.width
+                )));
+            }
+            if s.action_dim != o.action_dim || spec.horizon != o.horizon || spec.num_future != o.num_future {
+                return Err(input_err(format!(
+                    "{}: action dim {} / horizon {} / future {} differ from the batch's {} / {} / {}: declare an action_transform",
+                    src.name, s.action_dim, spec.horizon, spec.num_future, o.action_dim, o.horizon, o.num_future
+                )));
+            }
+            o.images.extend_from_slice(&s.image.data);
+            o.instructions.push(s.instruction);
+            o.actions.extend_from_slice(&s.actions);
+            o.action_mask.extend_from_slice(&s.action_mask);
+            o.has_actions.push(s.has_actions);
+            match &src.cache {
+                Some(c) => {
+                    if (c.meta.tokens, c.meta.dim) != o.feature_shape {
+                        return Err(input_err(format!("{}: cached features differ in shape across sources", src.name)));
+                    }
+                    let from = ds.episode(ep).from;
+                    for &i in &s.future_frame_idx {
+                        c.extend_frame(from + i, &mut o.future_features);
+                    }
+                }
+                None => {
+                    for f in &s.future {
+                        if (f.height, f.width) != (o.height, o.width) {
+                            return Err(input_err(format!("{}: future frame size differs: set sample.image_size", src.name)));
+                        }
+                        o.future.extend_from_slice(&f.data);
+                    }
+                }
+            }
+            o.future_clamped.extend_from_slice(&s.future_clamped);
+            o.dataset_ids.push(si);
+            o.positions.push((ep, t));
+        }
+        out.ok_or_else(|| input_err("batch_size must be > 0"))
+    }
+}
+
+/// The multi-threaded, deterministic, resumable batch loader.
+pub struct Loader {
+    shared: Arc<Shared>,
+    position: u64,
+    rx: Option<Receiver<(u64, Result<Batch>)>>,
+    stop: Arc<AtomicBool>,
+    workers: Vec<JoinHandle<()>>,
+    pending: BTreeMap<u64, Result<Batch>>,
+}
+
+impl Loader {
+    /// `probs`: per-source sampling probabilities (normalised here).
+    pub fn new(sources: Vec<Source>, probs: Vec<f64>, cfg: LoaderConfig) -> Result<Self> {
+        if sources.is_empty() || sources.len() != probs.len() {
+            return Err(input_err(format!("loader: {} sources and {} probabilities", sources.len(), probs.len())));
+        }
+        if cfg.batch_size == 0 {
+            return Err(input_err("loader: batch_size must be > 0"));
+        }
+        for s in &sources {
+            if s.dataset.num_frames() == 0 {
+                return Err(input_err(format!("{}: dataset has no frames", s.name)));
+            }
+        }
+        let total: f64 = probs.iter().sum();
+        let probs: Vec<f64> = probs.iter().map(|p| p / total).collect();
+        let mut acc = 0.0;
+        let cumulative = probs
+            .iter()
+            .map(|p| {
+                acc += p;
+                acc
+            })
+            .collect();
+        let shared = Arc::new(Shared { sources, probs, cumulative, cfg });
+        Ok(Self { shared, position: 0, rx: None, stop: Arc::new(AtomicBool::new(false)), workers: Vec::new(), pending: BTreeMap::new() })
+    }
+
+    /// Open every dataset of a mixture (`data_root` resolves relative paths), with each one's own stats.
+    pub fn from_mixture(mix: &Mixture, data_root: &Path, spec: &SampleSpec, cfg: LoaderConfig) -> Result<Self> {
+        let mut sources = Vec::new();
+        for (i, d) in mix.config.datasets.iter().enumerate() {
+            let root = mix.resolve(i, data_root);
+            let ds = Arc::new(LeRobotDataset::open(&root)?);
+            let mut spec = mix.config.sample.clone().unwrap_or_else(|| spec.clone());
+            if let Some(k) = &d.image_key {
+                spec.image_key = k.clone();
+            }
+            if let Some(k) = &d.action_key {
+                spec.action_key = k.clone();
+            }
+            let stats = if d.has_actions {
+                let (st, origin) = match &d.stats {
+                    Some(p) => (NormStats::load(p)?, p.clone()),
+                    None => (
+                        ds.stats().cloned().ok_or_else(|| file_err(root.join("meta/stats.json"), "missing"))?,
+                        root.join("meta/stats.json"),
+                    ),
+                };
+                let dim = ds.column(&spec.action_key).map(|c| c.dim).ok_or_else(|| {
+                    file_err(root.join("meta/info.json"), format!("no action feature '{}'", spec.action_key))
+                })?;
+                Some(st.check(&spec.action_key, dim, &origin)?.clone())
+            } else {
+                None
+            };
+            sources.push(Source {
+                name: d.name.clone(),
+                dataset: ds,
+                spec,
+                has_actions: d.has_actions,
+                transform: d.action_transform.clone(),
+                stats,
+                cache: None,
+            });
+        }
+        let probs = match mix.config.mode {
+            MixMode::Weights => mix.probs.clone(),
+            MixMode::Proportional => {
+                let sizes: Vec<usize> = sources.iter().map(|s| s.dataset.num_frames()).collect();
+                mix.with_sizes(&sizes)?.probs
+            }
+        };
+        Self::new(sources, probs, cfg)
+    }
+
+    pub fn sources(&self) -> &[Source] {
+        &self.shared.sources
+    }
+    pub fn probs(&self) -> &[f64] {
+        &self.shared.probs
+    }
+
+    /// Batch `b`, built on the calling thread (what the workers compute).
+    pub fn batch_at(&self, b: u64) -> Result<Batch> {
+        self.shared.batch(b)
+    }
+
+    fn start(&mut self) {
+        let workers = self.shared.cfg.workers.max(1);
+        let (tx, rx) = sync_channel(self.shared.cfg.prefetch.max(1));
+        let next = Arc::new(AtomicU64::new(self.position));
+        self.stop = Arc::new(AtomicBool::new(false));
+        for _ in 0..workers {
+            let (tx, next, stop, shared) = (tx.clone(), next.clone(), self.stop.clone(), self.shared.clone());
+            self.workers.push(std::thread::spawn(move || {
+                while !stop.load(Ordering::Relaxed) {
+                    let b = next.fetch_add(1, Ordering::Relaxed);
+                    let r = shared.batch(b);
+                    if tx.send((b, r)).is_err() {
+                        break;
+                    }
+                }
+            }));
+        }
+        self.rx = Some(rx);
+    }
+
+    fn shutdown(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(rx) = self.rx.take() {
+            drop(rx);
+        }
+        for w in self.workers.drain(..) {
+            let _ = w.join();
+        }
+        self.pending.clear();
+    }
+
+    /// The next batch in sequence (prefetched by the workers).
+    pub fn next_batch(&mut self) -> Result<Batch> {
+        if self.rx.is_none() {
+            self.start();
+        }
+        loop {
+            if let Some(r) = self.pending.remove(&self.position) {
+                self.position += 1;
+                return r;
+            }
+            let rx = self.rx.as_ref().expect("started above");
+            match rx.recv() {
+                Ok((b, r)) => {
+                    self.pending.insert(b, r);
+                }
+                Err(_) => return Err(input_err("loader workers stopped")),
+            }
+        }
+    }
+
+    pub fn state(&self) -> LoaderState {
+        LoaderState { seed: self.shared.cfg.seed, position: self.position }
+    }
+
+    /// Continue from a saved state (same sources and config, same seed).
+    pub fn restore(&mut self, st: LoaderState) -> Result<()> {
+        if st.seed != self.shared.cfg.seed {
+            return Err(input_err(format!("loader state has seed {}, the loader {}", st.seed, self.shared.cfg.seed)));
+        }
+        self.shutdown();
+        self.position = st.position;
+        Ok(())
+    }
+}
+
+impl Drop for Loader {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}

@@ -1,0 +1,124 @@
+//! The loader is deterministic given a seed (whatever the worker count) and resumes exactly at a position; the
+//! feature cache is read instead of decoding and is rebuilt when stale.
+
+
+
+use std::sync::Arc;
+
+use crate::common::*;
+use wog_data::cache::FeatureCache;
+use wog_data::{ActionTransform, Image, LeRobotDataset, Loader, LoaderConfig, SampleSpec, Source};
+
+fn source(ds: Arc<LeRobotDataset>, cache: Option<Arc<FeatureCache>>) -> Source {
+    let stats = ds.stats().unwrap().get("action").cloned();
+    Source {
+        name: "d".into(),
+        dataset: ds,
+        spec: SampleSpec::default(),
+        has_actions: true,
+        transform: ActionTransform::Identity,
+        stats,
+        cache,
+    }
+}
+
+#[test]
+fn deterministic_and_resumable() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write(&root, &[10, 14, 8], wog_data::lerobot::ImageStorage::Png);
+    let ds = Arc::new(LeRobotDataset::open(&root).unwrap());
+    let mut cfg = LoaderConfig { batch_size: 4, workers: 1, seed: 3, ..Default::default() };
+    cfg.augment.enabled = true;
+    let mut a = Loader::new(vec![source(ds.clone(), None)], vec![1.0], cfg.clone()).unwrap();
+    let seq: Vec<_> = (0..6).map(|_| a.next_batch().unwrap()).collect();
+    assert_eq!(seq[0].images.len(), 4 * H * W * 3);
+    assert_eq!(seq[0].actions.len(), 4 * 16 * 3);
+    assert_eq!(seq[0].future.len(), 4 * 4 * H * W * 3);
+    assert_ne!(seq[0].positions, seq[1].positions);
+    cfg.workers = 3;
+    let mut b = Loader::new(vec![source(ds.clone(), None)], vec![1.0], cfg.clone()).unwrap();
+    for s in &seq[..3] {
+        assert_eq!(&b.next_batch().unwrap(), s, "3 workers give the same batches");
+    }
+    let st = b.state();
+    assert_eq!(st.position, 3);
+    drop(b);
+    let mut c = Loader::new(vec![source(ds.clone(), None)], vec![1.0], cfg.clone()).unwrap();
+    c.restore(st).unwrap();
+    for s in &seq[3..] {
+        assert_eq!(&c.next_batch().unwrap(), s, "resumed batches match the uninterrupted run");
+    }
+    cfg.seed = 4;
+    let mut d = Loader::new(vec![source(ds, None)], vec![1.0], cfg).unwrap();
+    assert_ne!(d.next_batch().unwrap().positions, seq[0].positions);
+}
+
+/// A stand-in frozen encoder: 2 tokens x 3 dims from each frame's mean colour.
+fn encoder(frames: &[Image]) -> wog_data::Result<Vec<f32>> {
+    let mut out = Vec::new();
+    for f in frames {
+        let n = (f.height * f.width) as f32;
+        let mut m = [0f32; 3];
+        for p in f.data.chunks_exact(3) {
+            for c in 0..3 {
+                m[c] += p[c] as f32 / n;
+            }
+        }
+        out.extend_from_slice(&m);
+        out.extend(m.iter().map(|x| x / 2.0));
+    }
+    Ok(out)
+}
+
+#[test]
+fn feature_cache_is_used_and_rebuilt_when_stale() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write(&root, &[10, 6], wog_data::lerobot::ImageStorage::Png);
+    let ds = Arc::new(LeRobotDataset::open(&root).unwrap());
+    let cdir = FeatureCache::default_dir(&ds, "toy", "abc123");
+    let mut calls = 0;
+    let mut enc = |f: &[Image]| {
+        calls += f.len();
+        encoder(f)
+    };
+    let (cache, built) =
+        FeatureCache::open_or_build(&cdir, &ds, "observation.image", "toy", "abc123", (2, 3), 4, &mut enc, None).unwrap();
+    assert!(built);
+    let (_, built) =
+        FeatureCache::open_or_build(&cdir, &ds, "observation.image", "toy", "abc123", (2, 3), 4, &mut enc, None).unwrap();
+    assert!(!built, "a valid cache is reused");
+    assert_eq!(calls, 16, "the encoder ran once per frame");
+    // Other weights: stale.
+    let e = FeatureCache::open(&cdir, &ds, "toy", "other").err().unwrap();
+    assert!(matches!(e, wog_data::DataError::StaleCache { .. }), "{e}");
+    // The loader reads cached features for the future frames instead of decoding them.
+    let cache = Arc::new(cache);
+    let cfg = LoaderConfig { batch_size: 3, workers: 2, seed: 1, ..Default::default() };
+    let mut l = Loader::new(vec![source(ds.clone(), Some(cache.clone()))], vec![1.0], cfg).unwrap();
+    let b = l.next_batch().unwrap();
+    assert!(b.future.is_empty());
+    assert_eq!(b.feature_shape, (2, 3));
+    assert_eq!(b.future_features.len(), 3 * 4 * 6);
+    let (ep, t) = b.positions[0];
+    let idx = (t + 4).min(ds.episode(ep).length - 1);
+    let want = encoder(&[picture(ep, idx)]).unwrap();
+    for (a, w) in b.future_features[..6].iter().zip(&want) {
+        assert!((a - w).abs() <= w.abs() * 1e-3 + 1e-3, "f16 cache {a} vs {w}");
+    }
+    // Another dataset version (one more episode written over it): stale, then rebuilt.
+    drop(l);
+    drop(cache);
+    std::fs::remove_dir_all(root.join("data")).unwrap();
+    std::fs::remove_dir_all(root.join("meta")).unwrap();
+    write(&root, &[10, 6, 3], wog_data::lerobot::ImageStorage::Png);
+    let ds2 = LeRobotDataset::open(&root).unwrap();
+    let e = FeatureCache::open(&cdir, &ds2, "toy", "abc123").err().unwrap();
+    assert!(matches!(e, wog_data::DataError::StaleCache { .. }), "{e}");
+    let (c2, built) =
+        FeatureCache::open_or_build(&cdir, &ds2, "observation.image", "toy", "abc123", (2, 3), 4, &mut encoder, None)
+            .unwrap();
+    assert!(built);
+    assert_eq!(c2.meta.frames, 19);
+}

@@ -1,0 +1,91 @@
+//! WoG samples at episode boundaries: chunks never cross into the next episode, masks and clamps are right at
+//! the last steps; normalisation round trip; human (no-action) and transformed (UMI-style) sources.
+
+
+
+use crate::common::*;
+use wog_data::norm::{normalise, unnormalise};
+use wog_data::{build_sample, ActionTransform, LeRobotDataset, NormMode, SampleSpec};
+
+#[test]
+fn chunks_and_future_frames_respect_episode_ends() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write(&root, &[20, 6], wog_data::lerobot::ImageStorage::Png);
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let spec = SampleSpec::default();
+    let id = ActionTransform::Identity;
+    // Episode 0, t = 10: actions 10..19 valid, 20..25 past the end (mask false, repeat the last action).
+    let s = build_sample(&ds, "d", 0, 10, &spec, None, &id, true).unwrap();
+    assert_eq!(s.actions.len(), 16 * 3);
+    for k in 0..16 {
+        assert_eq!(s.action_mask[k], 10 + k < 20, "k={k}");
+        let want = action(0, (10 + k).min(19));
+        assert_eq!(&s.actions[k * 3..k * 3 + 3], &want, "k={k}: never the next episode's action");
+    }
+    assert_eq!(s.future_frame_idx, vec![14, 18, 19, 19]);
+    assert_eq!(s.future_clamped, vec![false, false, true, true]);
+    assert_eq!(s.future[0], picture(0, 14));
+    assert_eq!(s.future[3], picture(0, 19), "clamped to the last frame of episode 0, not episode 1");
+    assert_eq!(s.image, picture(0, 10));
+    assert_eq!(s.instruction, "task a");
+    assert_eq!(s.vae_frames().len(), 5);
+    // Last step of the last episode.
+    let s = build_sample(&ds, "d", 1, 5, &spec, None, &id, true).unwrap();
+    assert_eq!(s.action_mask.iter().filter(|m| **m).count(), 1);
+    assert!(s.future_clamped.iter().all(|c| *c));
+    assert_eq!(s.future_frame_idx, vec![5; 4]);
+    assert_eq!(s.instruction, "task b");
+    // First step: nothing clamped for a long episode.
+    let s = build_sample(&ds, "d", 0, 0, &spec, None, &id, true).unwrap();
+    assert!(s.action_mask.iter().all(|m| *m));
+    assert_eq!(s.future_frame_idx, vec![4, 8, 12, 16]);
+    assert!(build_sample(&ds, "d", 1, 6, &spec, None, &id, true).is_err());
+}
+
+#[test]
+fn normalisation_bounds_q99_and_passthrough() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write(&root, &[30, 30], wog_data::lerobot::ImageStorage::Png);
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let st = ds.stats().unwrap().get("action").unwrap().clone();
+    let spec = SampleSpec::default();
+    let s = build_sample(&ds, "d", 1, 3, &spec, Some(&st), &ActionTransform::Identity, true).unwrap();
+    assert!(s.actions.iter().all(|v| (-1.0..=1.0).contains(v)));
+    let mut back = s.actions.clone();
+    unnormalise(&st, NormMode::BoundsQ99, None, &mut back).unwrap();
+    let (raw, _) = wog_data::sample::action_chunk(ds.episode_values(1, "action").unwrap(), 3, 3, 16);
+    for (a, b) in back.iter().zip(&raw) {
+        assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+    }
+    // Dimension 0 (the episode index, constant 1 here? no: 0 and 1) has range; a zero-range stat passes through.
+    let mut z = st.clone();
+    z.q01[2] = 0.5;
+    z.q99[2] = 0.5;
+    let mut x = vec![3.0f32, 3.0, 3.0];
+    normalise(&z, NormMode::BoundsQ99, None, &mut x).unwrap();
+    assert_eq!(x[2], 3.0);
+    assert!(normalise(&st, NormMode::BoundsQ99, None, &mut [0.0; 4]).is_err());
+}
+
+#[test]
+fn human_and_umi_sources() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write(&root, &[12], wog_data::lerobot::ImageStorage::Png);
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let spec = SampleSpec::default();
+    let human = build_sample(&ds, "human", 0, 2, &spec, None, &ActionTransform::Pad { dim: 7 }, false).unwrap();
+    assert!(!human.has_actions);
+    assert!(human.action_mask.iter().all(|m| !m));
+    assert_eq!(human.actions, vec![0.0; 16 * 7]);
+    assert_eq!(human.future.len(), 4);
+    let t = ActionTransform::Linear { matrix: vec![vec![0.0, 1.0, 0.0], vec![2.0, 0.0, 0.0]], bias: vec![0.0, 1.0] };
+    let umi = build_sample(&ds, "umi", 0, 2, &spec, None, &t, true).unwrap();
+    assert_eq!(umi.action_dim, 2);
+    assert_eq!(&umi.actions[..2], &[action(0, 2)[1], 1.0]);
+    let bad = ActionTransform::Select { indices: vec![5] };
+    let e = build_sample(&ds, "umi", 0, 2, &spec, None, &bad, true).unwrap_err().to_string();
+    assert!(e.contains("index 5"), "{e}");
+}
