@@ -124,8 +124,10 @@ def markdown(results: dict, tasks: list[str], title: str) -> str:
     lines += [
         "",
         f"Success rate in % [95% Wilson interval], {results['episodes_per_task']} episodes per task on MT1 seed "
-        f"{results['seed']} layouts; policy: {results['policy']}; chunks: execute {results['execute']} of the "
-        f"server's horizon. avg = mean of the per-task rates.",
+        f"{results['seed']} layouts; policy: {results['policy']}; "
+        + ("the scripted expert, closed loop (one action per step, no server). " if results["expert"] else
+           f"chunks: execute {results['execute']} of the server's horizon, then re-plan. ")
+        + "avg = mean of the per-task rates.",
     ]
     return "\n".join(lines) + "\n"
 
@@ -181,6 +183,7 @@ def main(argv=None) -> int:
         "server_metadata": {str(k): (v if isinstance(v, (str, int, float, bool, list, dict, type(None))) else str(v)) for k, v in metadata.items()},
         "seed": args.seed,
         "episodes_per_task": args.episodes,
+        "expert": args.expert,
         "execute": 1 if args.expert else args.execute,
         "max_steps": None,
         "conditions": {},
