@@ -217,3 +217,34 @@ async fn thirty_two_concurrent_clients_unbatched_and_batched() {
         server.shutdown().await.unwrap();
     }
 }
+
+/// Panics on prompt "boom", otherwise answers like the deterministic backend.
+struct PanickyBackend(DeterministicBackend);
+
+impl wog_serve::PolicyBackend for PanickyBackend {
+    fn metadata(&self) -> wog_serve::ServerMetadata {
+        self.0.metadata()
+    }
+    fn infer_batch(&self, obs: &[wog_serve::Observation]) -> Result<Vec<wog_serve::ActionChunk>, String> {
+        if obs.iter().any(|o| o.prompt == "boom") {
+            panic!("backend exploded");
+        }
+        self.0.infer_batch(obs)
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn panicking_backend_fails_one_request_and_worker_survives() {
+    let inner = DeterministicBackend::new(16, 7);
+    let reference = DeterministicBackend::new(16, 7);
+    let cfg = ServeConfig { host: "127.0.0.1".into(), port: 0, ..ServeConfig::default() };
+    let server = wog_serve::bind(cfg, Arc::new(PanickyBackend(inner))).await.unwrap().spawn();
+    let (mut ws, _) = connect_meta(server.local_addr()).await;
+    let bad = wog_serve::Observation { prompt: "boom".into(), ..obs(1, 16, false) };
+    let line = expect_error(&mut ws, encode_observation(&bad)).await;
+    assert!(line.contains("policy backend panicked: backend exploded"), "{line}");
+    let (mut ok, _) = connect_meta(server.local_addr()).await;
+    let o = obs(2, 16, false);
+    assert_eq!(infer(&mut ok, &o).await.actions, reference.expected(&o));
+    server.shutdown().await.unwrap();
+}
