@@ -2,7 +2,8 @@
 //! way torch-sys finds it: `LIBTORCH_USE_PYTORCH` + the active Python (`python` under `VIRTUAL_ENV`, else
 //! `python3`), or `LIBTORCH` (+ `LIBTORCH_INCLUDE` / `LIBTORCH_LIB`). csrc/shim_nccl.cpp (ProcessGroupNCCL)
 //! is added when libtorch_cuda.so and the CUDA + NCCL headers (the wheel's nvidia-* packages, or the
-//! colon-separated dirs in `WOG_DIST_CUDA_INCLUDE`) are all present; `WOG_DIST_NCCL=0` turns it off.
+//! colon-separated dirs in `WOG_DIST_CUDA_INCLUDE`) are all present; `WOG_DIST_NCCL=0` turns it off and
+//! `WOG_DIST_NCCL=1` makes missing headers a build error.
 use std::env;
 use std::path::PathBuf;
 use std::process::Command;
@@ -93,15 +94,19 @@ fn cuda_includes(torch: &Torch) -> Option<Vec<PathBuf>> {
     let needed = ["cuda_runtime.h", "crt/host_config.h", "nv/target", "nccl.h"];
     let missing: Vec<&str> = needed.iter().copied().filter(|f| !dirs.iter().any(|d| d.join(f).exists())).collect();
     if missing.is_empty() {
-        Some(dirs)
-    } else {
-        println!(
-            "cargo:warning=wog-dist: NCCL backend not built (libtorch_cuda present, but no {} in the wheel's nvidia/*/include \
-             or WOG_DIST_CUDA_INCLUDE; pip install nvidia-cuda-crt nvidia-cuda-cccl to add it); Gloo only",
-            missing.join(", ")
-        );
-        None
+        return Some(dirs);
     }
+    let msg = format!(
+        "wog-dist: NCCL backend not built: libtorch_cuda is present but {} is in neither the wheel's nvidia/*/include \
+         nor WOG_DIST_CUDA_INCLUDE (pip install nvidia-cuda-crt nvidia-cuda-cccl matching the wheel's CUDA)",
+        missing.join(", ")
+    );
+    if rerun_env("WOG_DIST_NCCL").as_deref() == Some("1") {
+        panic!("{msg}; WOG_DIST_NCCL=1 asked for it");
+    }
+    // Gloo-only is the normal CPU build: say it only in the build log (cargo -vv), not as a warning.
+    println!("{msg}");
+    None
 }
 
 fn base_build(torch: &Torch) -> cc::Build {

@@ -166,7 +166,9 @@ impl ProcessGroup {
         }
         if cfg.backend == Backend::Nccl && !nccl_available() {
             return Err(DistError::Config(
-                "backend nccl requested but this build of wog-dist has no NCCL (see crates/wog-dist/build.rs)".into(),
+                "backend nccl requested but this build of wog-dist has no NCCL: rebuild with the CUDA + NCCL headers \
+                 (pip install nvidia-cuda-crt nvidia-cuda-cccl; WOG_DIST_NCCL=1 makes their absence a build error)"
+                    .into(),
             ));
         }
         // Gloo binds its own socket: GLOO_SOCKET_IFNAME wins; a loopback master means a one-machine run, so

@@ -329,7 +329,7 @@ fn from_env_names_the_bad_variable() {
     let run = |env: &[(&str, &str)]| {
         let mut c = Command::new(std::env::current_exe().unwrap());
         c.args(["from_env_child", "--exact", "--nocapture", "--ignored"]).env(ROLE, "env");
-        for v in ["RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"] {
+        for v in ["RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT", "WOG_DIST_BACKEND"] {
             c.env_remove(v);
         }
         c.envs(env.iter().copied());
@@ -344,6 +344,13 @@ fn from_env_names_the_bad_variable() {
     assert!(e.contains("ENV: environment variable MASTER_PORT `http` is not a TCP port"), "{e}");
     assert!(run(&[("WORLD_SIZE", "2"), ("RANK", "2")]).contains("ENV: environment variable RANK 2 is not below"));
     assert!(run(&[("WORLD_SIZE", "two")]).contains("ENV: environment variable WORLD_SIZE `two` is not"));
+    let e = run(&[("WORLD_SIZE", "1"), ("WOG_DIST_BACKEND", "mpi")]);
+    assert!(e.contains("ENV: environment variable WOG_DIST_BACKEND `mpi`: expected gloo or nccl"), "{e}");
+    if !wog_dist::nccl_available() {
+        let nccl =
+            [base[0], base[1], ("MASTER_ADDR", "127.0.0.1"), ("MASTER_PORT", "29999"), ("WOG_DIST_BACKEND", "nccl")];
+        assert!(run(&nccl).contains("ENV: backend nccl requested but this build of wog-dist has no NCCL"));
+    }
 }
 
 #[test]
