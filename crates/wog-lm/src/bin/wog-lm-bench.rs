@@ -2,6 +2,7 @@
 //! each wog-lm loader on its fixture and on the real SmolLM2-135M-Instruct GGUF.
 //!
 //!     cargo run --release -p wog-lm --bin wog-lm-bench -- [--out bench/results/lm.md]
+//! (or in the dev profile with `--config 'profile.dev.package.wog-lm.opt-level=3'`)
 //!
 //! Each case runs in a child process of this binary so that its peak RSS (VmHWM) is its own.
 
