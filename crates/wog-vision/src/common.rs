@@ -1,0 +1,155 @@
+//! Pieces shared by the ViT encoders: which block's output to take, image checks and normalisation,
+//! position-embedding resampling, and attention with the checkpoints' own projection names.
+
+use crate::checkpoint::sub;
+use crate::{input_err, Result};
+use wog_nn::layers::Linear;
+use wog_nn::{Kind, Path, Tensor};
+
+/// Which hidden state a ViT returns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum FeatureLayer {
+    /// Output of the last block followed by the final norm (HF `last_hidden_state`).
+    #[default]
+    Last,
+    /// Output of the second-to-last block, no final norm (OpenVLA / Prismatic: HF `hidden_states[-2]`,
+    /// timm `get_intermediate_layers(n={depth - 2})`).
+    Penultimate,
+    /// Output of block `i` (0-based), no final norm (HF `hidden_states[i + 1]`).
+    Block(usize),
+}
+
+impl FeatureLayer {
+    /// Index of the last block to run, and whether the final norm follows it; `None` when out of range.
+    pub fn resolve(self, depth: usize) -> Option<(usize, bool)> {
+        match self {
+            FeatureLayer::Last => depth.checked_sub(1).map(|i| (i, true)),
+            FeatureLayer::Penultimate => depth.checked_sub(2).map(|i| (i, false)),
+            FeatureLayer::Block(i) => (i < depth).then_some((i, false)),
+        }
+    }
+}
+
+/// Tokens of a ViT forward: `tokens` [batch, num_prefix + patches, dim], prefix = class + register tokens.
+#[derive(Debug)]
+pub struct VitOutput {
+    /// [batch, num_prefix + patches, dim]
+    pub tokens: Tensor,
+    pub num_prefix: i64,
+    /// Patch grid (rows, cols).
+    pub grid: (i64, i64),
+}
+
+impl VitOutput {
+    /// [batch, patches, dim]
+    pub fn patch_tokens(&self) -> Tensor {
+        let n = self.tokens.size()[1];
+        self.tokens.narrow(1, self.num_prefix, n - self.num_prefix)
+    }
+
+    /// [batch, dim] (the first token), when there is a class token.
+    pub fn cls_token(&self) -> Option<Tensor> {
+        (self.num_prefix > 0).then(|| self.tokens.select(1, 0))
+    }
+}
+
+/// Checks `t` is a float [batch, channels, H, W] with H, W ≥ `min_hw`.
+pub fn check_image(what: &str, t: &Tensor, channels: i64, min_hw: i64) -> Result<()> {
+    let s = t.size();
+    if s.len() != 4 || s[1] != channels {
+        return Err(input_err(what, format!("got shape {s:?}, expected [batch, {channels}, H, W]")));
+    }
+    if s[0] < 1 || s[2] < min_hw || s[3] < min_hw {
+        return Err(input_err(what, format!("got shape {s:?}, expected batch ≥ 1 and H, W ≥ {min_hw}")));
+    }
+    if !matches!(t.kind(), Kind::Float | Kind::BFloat16 | Kind::Half | Kind::Double) {
+        return Err(input_err(what, format!("got dtype {:?}, expected a float tensor", t.kind())));
+    }
+    Ok(())
+}
+
+/// (x - mean) / std per channel. `x`: [batch, C, H, W], `mean`/`std`: C values.
+pub fn normalize(x: &Tensor, mean: &[f64], std: &[f64]) -> Tensor {
+    let opts = (Kind::Float, x.device());
+    let c = mean.len() as i64;
+    let m = Tensor::from_slice(mean).to_kind(Kind::Float).to_device(x.device()).view([1, c, 1, 1]);
+    let s = Tensor::from_slice(std).to_kind(Kind::Float).to_device(x.device()).view([1, c, 1, 1]);
+    let _ = opts;
+    ((x.to_kind(Kind::Float) - m) / s).to_kind(x.kind())
+}
+
+/// ImageNet mean / std (DINOv2).
+pub const IMAGENET_MEAN: [f64; 3] = [0.485, 0.456, 0.406];
+pub const IMAGENET_STD: [f64; 3] = [0.229, 0.224, 0.225];
+/// SigLIP's mean / std.
+pub const HALF: [f64; 3] = [0.5, 0.5, 0.5];
+
+/// Bicubic resampling of a square grid of position embeddings, computed in f32 as transformers and timm do.
+/// `pos`: [1, g*g, dim] -> [1, rows*cols, dim] (`align_corners=False`; `antialias` as the reference does).
+pub fn resample_grid(pos: &Tensor, rows: i64, cols: i64, antialias: bool) -> Tensor {
+    let (n, dim) = (pos.size()[1], pos.size()[2]);
+    let g = (n as f64).sqrt().round() as i64;
+    let kind = pos.kind();
+    let grid = pos.to_kind(Kind::Float).reshape([1, g, g, dim]).permute([0, 3, 1, 2]);
+    let out = if antialias {
+        grid.internal_upsample_bicubic2d_aa([rows, cols], false, None, None)
+    } else {
+        grid.upsample_bicubic2d([rows, cols], false, None, None)
+    };
+    out.to_kind(kind).permute([0, 2, 3, 1]).reshape([1, rows * cols, dim])
+}
+
+/// Multi-head self-attention with separate q/k/v/o projections under arbitrary dotted names
+/// (`attention.attention.query`, `attention.output.dense`, ...). Scale head_dim^-0.5.
+#[derive(Debug)]
+pub struct SelfAttention {
+    pub q: Linear,
+    pub k: Linear,
+    pub v: Linear,
+    pub o: Linear,
+    pub heads: i64,
+}
+
+impl SelfAttention {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(vs: &Path, names: [&str; 4], dim: i64, heads: i64, qkv_bias: bool) -> Self {
+        Self {
+            q: Linear::new(sub(vs, names[0]), dim, dim, qkv_bias),
+            k: Linear::new(sub(vs, names[1]), dim, dim, qkv_bias),
+            v: Linear::new(sub(vs, names[2]), dim, dim, qkv_bias),
+            o: Linear::new(sub(vs, names[3]), dim, dim, true),
+            heads,
+        }
+    }
+
+    pub fn num_params(dim: i64, qkv_bias: bool) -> u64 {
+        3 * Linear::num_params(dim, dim, qkv_bias) + Linear::num_params(dim, dim, true)
+    }
+
+    /// [b, n, dim] -> [b, n, dim]
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let (b, n, d) = x.size3().expect("[b, n, d]");
+        let hd = d / self.heads;
+        let split = |t: Tensor| t.view([b, n, self.heads, hd]).transpose(1, 2);
+        let (q, k, v) = (split(self.q.forward(x)), split(self.k.forward(x)), split(self.v.forward(x)));
+        let y = Tensor::scaled_dot_product_attention(&q, &k, &v, None::<&Tensor>, 0.0, false, None, false);
+        self.o.forward(&y.transpose(1, 2).reshape([b, n, d]))
+    }
+}
+
+/// Per-channel scale `x * lambda` (DINOv2 LayerScale, timm `ls1.gamma` / OpenVLA `ls1.scale_factor`).
+#[derive(Debug)]
+pub struct LayerScale {
+    pub scale: Tensor,
+}
+
+impl LayerScale {
+    pub fn new(vs: &Path, name: &str, dim: i64, init: f64) -> Self {
+        Self { scale: vs.var(name, &[dim], wog_nn::Init::Const(init)) }
+    }
+
+    /// [.., dim] -> [.., dim]
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        x * self.scale.to_kind(x.kind())
+    }
+}
