@@ -121,7 +121,11 @@ impl FeatureCache {
             return Err(stale(format!("built by encoder '{}', wanted '{encoder}'", meta.encoder)));
         }
         if meta.weights_hash != weights_hash {
-            return Err(stale(format!("built from weights {}, wanted {}", short(&meta.weights_hash), short(weights_hash))));
+            return Err(stale(format!(
+                "built from weights {}, wanted {}",
+                short(&meta.weights_hash),
+                short(weights_hash)
+            )));
         }
         let fp = dataset_fingerprint(ds.root())?;
         if meta.dataset_fingerprint != fp || meta.frames != ds.num_frames() {
@@ -166,7 +170,11 @@ impl FeatureCache {
                 if out.len() != chunk.len() * per {
                     return Err(DataError::Encoder {
                         name: encoder_name.into(),
-                        msg: format!("returned {} values for {} frames, expected {tokens}x{dim} each", out.len(), chunk.len()),
+                        msg: format!(
+                            "returned {} values for {} frames, expected {tokens}x{dim} each",
+                            out.len(),
+                            chunk.len()
+                        ),
                     });
                 }
                 if out.iter().any(|x| !x.is_finite()) {
@@ -219,10 +227,15 @@ impl FeatureCache {
         progress: Option<&ProgressBar>,
     ) -> Result<(Self, bool)> {
         match Self::open(dir, ds, encoder_name, weights_hash) {
-            Ok(c) if c.meta.tokens == shape.0 && c.meta.dim == shape.1 && c.meta.image_key == image_key => Ok((c, false)),
+            Ok(c) if c.meta.tokens == shape.0 && c.meta.dim == shape.1 && c.meta.image_key == image_key => {
+                Ok((c, false))
+            }
             Ok(_) | Err(DataError::StaleCache { .. }) | Err(DataError::File { .. }) => {
                 tracing::info!("feature cache {}: building", dir.display());
-                Ok((Self::build(dir, ds, image_key, encoder_name, weights_hash, shape, batch, encoder, progress)?, true))
+                Ok((
+                    Self::build(dir, ds, image_key, encoder_name, weights_hash, shape, batch, encoder, progress)?,
+                    true,
+                ))
             }
             Err(e) => Err(e),
         }

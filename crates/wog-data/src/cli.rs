@@ -123,8 +123,17 @@ pub fn cache_build(
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     pb.set_prefix(format!("cache {encoder_name}"));
-    let (cache, built) =
-        FeatureCache::open_or_build(&dir, &ds, image_key, encoder_name, weights_hash, shape, batch, encoder, Some(&pb))?;
+    let (cache, built) = FeatureCache::open_or_build(
+        &dir,
+        &ds,
+        image_key,
+        encoder_name,
+        weights_hash,
+        shape,
+        batch,
+        encoder,
+        Some(&pb),
+    )?;
     pb.finish_and_clear();
     tracing::info!("feature cache {} {}", cache.dir().display(), if built { "built" } else { "up to date" });
     Ok(dir)

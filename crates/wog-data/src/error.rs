@@ -30,14 +30,3 @@ pub(crate) fn file_err(path: impl AsRef<Path>, msg: impl Display) -> DataError {
 pub(crate) fn input_err(msg: impl Display) -> DataError {
     DataError::Input(msg.to_string().replace('\n', " "))
 }
-
-/// Attach a path to any displayable error.
-pub(crate) trait WithPath<T> {
-    fn at(self, path: impl AsRef<Path>) -> Result<T>;
-}
-
-impl<T, E: Display> WithPath<T> for std::result::Result<T, E> {
-    fn at(self, path: impl AsRef<Path>) -> Result<T> {
-        self.map_err(|e| file_err(path, e))
-    }
-}

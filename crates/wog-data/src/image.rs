@@ -98,7 +98,8 @@ impl Image {
         if self.data.len() != other.data.len() {
             return f64::INFINITY;
         }
-        let s: u64 = self.data.iter().zip(&other.data).map(|(a, b)| (*a as i32 - *b as i32).unsigned_abs() as u64).sum();
+        let s: u64 =
+            self.data.iter().zip(&other.data).map(|(a, b)| (*a as i32 - *b as i32).unsigned_abs() as u64).sum();
         s as f64 / self.data.len().max(1) as f64
     }
 }

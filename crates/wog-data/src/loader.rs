@@ -177,7 +177,10 @@ impl Shared {
                 None => {
                     for f in &s.future {
                         if (f.height, f.width) != (o.height, o.width) {
-                            return Err(input_err(format!("{}: future frame size differs: set sample.image_size", src.name)));
+                            return Err(input_err(format!(
+                                "{}: future frame size differs: set sample.image_size",
+                                src.name
+                            )));
                         }
                         o.future.extend_from_slice(&f.data);
                     }
@@ -226,7 +229,14 @@ impl Loader {
             })
             .collect();
         let shared = Arc::new(Shared { sources, probs, cumulative, cfg });
-        Ok(Self { shared, position: 0, rx: None, stop: Arc::new(AtomicBool::new(false)), workers: Vec::new(), pending: BTreeMap::new() })
+        Ok(Self {
+            shared,
+            position: 0,
+            rx: None,
+            stop: Arc::new(AtomicBool::new(false)),
+            workers: Vec::new(),
+            pending: BTreeMap::new(),
+        })
     }
 
     /// Open every dataset of a mixture (`data_root` resolves relative paths), with each one's own stats.

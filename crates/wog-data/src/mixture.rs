@@ -20,7 +20,11 @@ pub enum ActionTransform {
     /// Append zeros up to `dim`.
     Pad { dim: usize },
     /// y = M x + b, M is [out, in].
-    Linear { matrix: Vec<Vec<f32>>, #[serde(default)] bias: Vec<f32> },
+    Linear {
+        matrix: Vec<Vec<f32>>,
+        #[serde(default)]
+        bias: Vec<f32>,
+    },
 }
 
 impl ActionTransform {

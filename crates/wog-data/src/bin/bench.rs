@@ -14,7 +14,10 @@ use wog_data::{ActionTransform, Image, LeRobotDataset, LeRobotWriter, Loader, Lo
 fn synth(root: &PathBuf, episodes: usize, frames: usize) -> wog_data::Result<()> {
     let s = 128;
     let feats = Features(vec![
-        ("observation.image".into(), Feature { dtype: "video".into(), shape: vec![s, s, 3], names: json!(null), info: None }),
+        (
+            "observation.image".into(),
+            Feature { dtype: "video".into(), shape: vec![s, s, 3], names: json!(null), info: None },
+        ),
         ("action".into(), Feature { dtype: "float32".into(), shape: vec![4], names: json!(null), info: None }),
     ]);
     let opts = EncodeOptions { codec: VideoCodec::H264, crf: 30, gop: 2 };
@@ -82,7 +85,11 @@ fn main() -> wog_data::Result<()> {
                 let _ = std::fs::remove_dir_all(&r);
                 let t = Instant::now();
                 synth(&r, episodes, frames)?;
-                println!("wrote {} ({episodes} episodes x {frames} frames, 128 px h264) in {:.1}s", r.display(), t.elapsed().as_secs_f64());
+                println!(
+                    "wrote {} ({episodes} episodes x {frames} frames, 128 px h264) in {:.1}s",
+                    r.display(),
+                    t.elapsed().as_secs_f64()
+                );
             }
             r
         }
@@ -111,15 +118,23 @@ fn main() -> wog_data::Result<()> {
     }
     let seek_fps = m as f64 / t.elapsed().as_secs_f64();
     println!("decode, seek to one sample's frames: {m} frames, {seek_fps:.0} frames/s (100 samples)");
-    let mut rows = vec![("decode whole episodes (frames/s)".to_string(), seq_fps), ("decode by seeking, 5 frames/sample (frames/s)".into(), seek_fps)];
+    let mut rows = vec![
+        ("decode whole episodes (frames/s)".to_string(), seq_fps),
+        ("decode by seeking, 5 frames/sample (frames/s)".into(), seek_fps),
+    ];
     // 3. Loader batches/s: frame cache off (decode per sample), frame cache on, feature cache.
     let spec = SampleSpec::default();
-    for (label, cache_bytes, feat) in [("loader, no frame cache (decode every sample)", 0usize, false), ("loader, decoded-episode cache", 1usize << 30, false), ("loader, feature cache for future frames", 1usize << 30, true)] {
+    for (label, cache_bytes, feat) in [
+        ("loader, no frame cache (decode every sample)", 0usize, false),
+        ("loader, decoded-episode cache", 1usize << 30, false),
+        ("loader, feature cache for future frames", 1usize << 30, true),
+    ] {
         let ds = Arc::new(LeRobotDataset::open_with_cache(&root, cache_bytes)?);
         let cache = if feat {
             let dir = FeatureCache::default_dir(&ds, "toy", "bench");
             let t = Instant::now();
-            let (c, built) = FeatureCache::open_or_build(&dir, &ds, key, "toy", "bench", (16, 64), 64, &mut toy_encoder, None)?;
+            let (c, built) =
+                FeatureCache::open_or_build(&dir, &ds, key, "toy", "bench", (16, 64), 64, &mut toy_encoder, None)?;
             if built {
                 println!("built feature cache (16x64 f16 per frame) in {:.1}s", t.elapsed().as_secs_f64());
             }
@@ -128,7 +143,15 @@ fn main() -> wog_data::Result<()> {
             None
         };
         let stats = ds.stats().and_then(|s| s.get("action").cloned());
-        let src = Source { name: "bench".into(), dataset: ds, spec: spec.clone(), has_actions: true, transform: ActionTransform::Identity, stats, cache };
+        let src = Source {
+            name: "bench".into(),
+            dataset: ds,
+            spec: spec.clone(),
+            has_actions: true,
+            transform: ActionTransform::Identity,
+            stats,
+            cache,
+        };
         let cfg = LoaderConfig { batch_size: bs, workers: 2, prefetch: 4, seed: 0, ..Default::default() };
         let mut l = Loader::new(vec![src], vec![1.0], cfg)?;
         let nb = if cache_bytes == 0 { batches / 4 } else { batches };

@@ -170,8 +170,9 @@ pub fn string_column(batches: &[RecordBatch], path: &Path, name: &str) -> Result
     for b in batches {
         let a = column(b, path, name)?;
         out.extend(
-            strings_of(a.as_ref())
-                .ok_or_else(|| file_err(path, format!("column '{name}' has type {}, expected strings", a.data_type())))?,
+            strings_of(a.as_ref()).ok_or_else(|| {
+                file_err(path, format!("column '{name}' has type {}, expected strings", a.data_type()))
+            })?,
         );
     }
     Ok(out)

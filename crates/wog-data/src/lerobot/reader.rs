@@ -142,7 +142,12 @@ impl LeRobotDataset {
             episodes,
             columns,
             stats,
-            cache: Mutex::new(FrameCache { budget: cache_bytes, used: 0, order: VecDeque::new(), map: BTreeMap::new() }),
+            cache: Mutex::new(FrameCache {
+                budget: cache_bytes,
+                used: 0,
+                order: VecDeque::new(),
+                map: BTreeMap::new(),
+            }),
         })
     }
 
@@ -238,15 +243,21 @@ impl LeRobotDataset {
     pub fn frame(&self, ep: usize, idx: usize, key: &str) -> Result<Image> {
         let frames = self.episode_frames(ep, key)?;
         frames.get(idx).cloned().ok_or_else(|| {
-            input_err(format!("{}: frame {idx} out of range for episode {ep} ({} frames)", self.root.display(), frames.len()))
+            input_err(format!(
+                "{}: frame {idx} out of range for episode {ep} ({} frames)",
+                self.root.display(),
+                frames.len()
+            ))
         })
     }
 
     fn decode(&self, ep: usize, key: &str, indices: Option<&[usize]>) -> Result<Vec<Image>> {
         let e = self.ep(ep)?;
-        let feat = self.info.features.get(key).ok_or_else(|| {
-            file_err(self.root.join("meta/info.json"), format!("no feature '{key}'"))
-        })?;
+        let feat = self
+            .info
+            .features
+            .get(key)
+            .ok_or_else(|| file_err(self.root.join("meta/info.json"), format!("no feature '{key}'")))?;
         let all: Vec<usize> = (0..e.length).collect();
         let idx = indices.unwrap_or(&all);
         if let Some(&bad) = idx.iter().find(|&&i| i >= e.length) {

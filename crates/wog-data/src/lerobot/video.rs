@@ -7,11 +7,11 @@
 use std::path::{Path, PathBuf};
 use std::sync::Once;
 
-use ffmpeg_next as ff;
 use ff::format::Pixel;
 use ff::software::scaling::{Context as Scaler, Flags};
 use ff::util::frame::video::Video as Frame;
 use ff::{codec, Rational};
+use ffmpeg_next as ff;
 
 use crate::error::{file_err, Result};
 use crate::image::Image;
@@ -262,34 +262,46 @@ impl VideoEncoder {
             VideoCodec::H264 => &["libx264"],
             VideoCodec::Av1 => &["libsvtav1", "libaom-av1"],
         };
-        let (name, enc_codec) = names
-            .iter()
-            .find_map(|n| ff::encoder::find_by_name(n).map(|c| (*n, c)))
-            .ok_or_else(|| file_err(path, format!("no {:?} encoder in this FFmpeg (tried {names:?})", opts.codec)))?;
         let global_header = octx.format().flags().contains(ff::format::Flags::GLOBAL_HEADER);
-        let mut ost = octx.add_stream(enc_codec).map_err(|e| file_err(path, format!("cannot add stream: {e}")))?;
-        let mut enc = codec::context::Context::new_with_codec(enc_codec)
-            .encoder()
-            .video()
-            .map_err(|e| file_err(path, format!("cannot create encoder: {e}")))?;
         let enc_tb = Rational(1, fps as i32);
-        enc.set_width(width);
-        enc.set_height(height);
-        enc.set_format(Pixel::YUV420P);
-        enc.set_time_base(enc_tb);
-        enc.set_frame_rate(Some(Rational(fps as i32, 1)));
-        enc.set_gop(opts.gop);
-        if global_header {
-            enc.set_flags(codec::Flags::GLOBAL_HEADER);
+        let mut opened = None;
+        let mut why = Vec::new();
+        for name in names {
+            let Some(enc_codec) = ff::encoder::find_by_name(name) else {
+                why.push(format!("{name}: not in this FFmpeg"));
+                continue;
+            };
+            let mut enc = codec::context::Context::new_with_codec(enc_codec)
+                .encoder()
+                .video()
+                .map_err(|e| file_err(path, format!("cannot create encoder: {e}")))?;
+            enc.set_width(width);
+            enc.set_height(height);
+            enc.set_format(Pixel::YUV420P);
+            enc.set_time_base(enc_tb);
+            enc.set_frame_rate(Some(Rational(fps as i32, 1)));
+            enc.set_gop(opts.gop);
+            if global_header {
+                enc.set_flags(codec::Flags::GLOBAL_HEADER);
+            }
+            let mut dict = ff::Dictionary::new();
+            dict.set("crf", &opts.crf.to_string());
+            match *name {
+                "libx264" => dict.set("preset", "veryfast"),
+                "libsvtav1" => dict.set("preset", "10"),
+                _ => dict.set("cpu-used", "8"),
+            }
+            match enc.open_with(dict) {
+                Ok(e) => {
+                    opened = Some((enc_codec, e));
+                    break;
+                }
+                Err(e) => why.push(format!("{name}: {e}")),
+            }
         }
-        let mut dict = ff::Dictionary::new();
-        dict.set("crf", &opts.crf.to_string());
-        match name {
-            "libx264" => dict.set("preset", "veryfast"),
-            "libsvtav1" => dict.set("preset", "10"),
-            _ => dict.set("cpu-used", "8"),
-        }
-        let encoder = enc.open_with(dict).map_err(|e| file_err(path, format!("cannot open {name}: {e}")))?;
+        let (enc_codec, encoder) =
+            opened.ok_or_else(|| file_err(path, format!("cannot open an encoder ({})", why.join("; "))))?;
+        let mut ost = octx.add_stream(enc_codec).map_err(|e| file_err(path, format!("cannot add stream: {e}")))?;
         ost.set_parameters(&encoder);
         ost.set_time_base(enc_tb);
         octx.write_header().map_err(|e| file_err(path, format!("cannot write header: {e}")))?;
@@ -347,6 +359,7 @@ impl VideoEncoder {
         let mut pkt = ff::Packet::empty();
         while self.encoder.receive_packet(&mut pkt).is_ok() {
             pkt.set_stream(0);
+            pkt.set_duration(1);
             pkt.rescale_ts(self.enc_tb, self.ost_tb);
             pkt.write_interleaved(&mut self.octx).map_err(|e| file_err(&self.path, format!("write failed: {e}")))?;
         }

@@ -60,7 +60,8 @@ impl PixelStats {
             let n: u64 = h.iter().sum();
             let nf = n.max(1) as f64;
             let mean = h.iter().enumerate().map(|(v, c)| v as f64 * *c as f64).sum::<f64>() / nf / 255.0;
-            let var = h.iter().enumerate().map(|(v, c)| (v as f64 / 255.0 - mean).powi(2) * *c as f64).sum::<f64>() / nf;
+            let var =
+                h.iter().enumerate().map(|(v, c)| (v as f64 / 255.0 - mean).powi(2) * *c as f64).sum::<f64>() / nf;
             let q = |q: f64| {
                 let mut cum = 0u64;
                 for (v, c) in h.iter().enumerate() {
@@ -367,7 +368,8 @@ impl LeRobotWriter {
     fn open_video(&mut self, key: &str, pos: (usize, usize), opts: &EncodeOptions) -> Result<()> {
         let shape = self.info.features.get(key).expect("visual feature").shape.clone();
         let rel = format_template(VIDEO_PATH, &[("video_key", &key), ("chunk_index", &pos.0), ("file_index", &pos.1)]);
-        let enc = VideoEncoder::create(&self.root.join(rel), shape[1] as u32, shape[0] as u32, self.info.fps as u32, opts)?;
+        let enc =
+            VideoEncoder::create(&self.root.join(rel), shape[1] as u32, shape[0] as u32, self.info.fps as u32, opts)?;
         self.videos.insert(key.to_string(), VideoFile { enc, chunk: pos.0, file: pos.1 });
         Ok(())
     }
@@ -382,23 +384,35 @@ impl LeRobotWriter {
         for (k, f) in self.info.features.iter() {
             let (field, col): (Field, ArrayRef) = if f.is_image() {
                 let pngs = self.rows_png.remove(k).unwrap_or_default();
-                let sf = Fields::from(vec![Field::new("bytes", DataType::Binary, true), Field::new("path", DataType::Utf8, true)]);
+                let sf = Fields::from(vec![
+                    Field::new("bytes", DataType::Binary, true),
+                    Field::new("path", DataType::Utf8, true),
+                ]);
                 let bytes = BinaryArray::from(pngs.iter().map(|b| b.as_slice()).collect::<Vec<_>>());
                 let paths = StringArray::from(vec![None::<&str>; n]);
                 let st = StructArray::new(sf.clone(), vec![Arc::new(bytes), Arc::new(paths)], None);
                 (Field::new(k, DataType::Struct(sf), true), Arc::new(st))
             } else if f.is_video() {
                 continue;
-            } else if let Some(j) = ["frame_index", "episode_index", "index", "task_index"].iter().position(|x| x == k) {
+            } else if let Some(j) = ["frame_index", "episode_index", "index", "task_index"].iter().position(|x| x == k)
+            {
                 let v: Vec<i64> = self.rows_meta.iter().map(|r| r[j]).collect();
                 (Field::new(k, DataType::Int64, true), Arc::new(Int64Array::from(v)))
             } else if k == "timestamp" {
-                (Field::new(k, DataType::Float32, true), Arc::new(Float32Array::from(std::mem::take(&mut self.rows_ts))))
+                (
+                    Field::new(k, DataType::Float32, true),
+                    Arc::new(Float32Array::from(std::mem::take(&mut self.rows_ts))),
+                )
             } else {
                 let v = self.rows_values.remove(k).unwrap_or_default();
                 let (dt, arr): (DataType, ArrayRef) = match f.dtype.as_str() {
-                    "float64" => (DataType::Float64, Arc::new(Float64Array::from(v.iter().map(|x| *x as f64).collect::<Vec<_>>()))),
-                    "int64" | "int32" | "bool" => (DataType::Int64, Arc::new(Int64Array::from(v.iter().map(|x| *x as i64).collect::<Vec<_>>()))),
+                    "float64" => (
+                        DataType::Float64,
+                        Arc::new(Float64Array::from(v.iter().map(|x| *x as f64).collect::<Vec<_>>())),
+                    ),
+                    "int64" | "int32" | "bool" => {
+                        (DataType::Int64, Arc::new(Int64Array::from(v.iter().map(|x| *x as i64).collect::<Vec<_>>())))
+                    }
                     _ => (DataType::Float32, Arc::new(Float32Array::from(v))),
                 };
                 if f.shape == [1] {
@@ -462,15 +476,20 @@ impl LeRobotWriter {
             "creator": {"library": "pyarrow", "version": "21.0.0"},
             "pandas_version": "2.3.3"
         });
-        let schema = Schema::new(vec![Field::new("task_index", DataType::Int64, true), Field::new("task", DataType::Utf8, true)])
-            .with_metadata([("pandas".to_string(), pandas.to_string())].into());
+        let schema = Schema::new(vec![
+            Field::new("task_index", DataType::Int64, true),
+            Field::new("task", DataType::Utf8, true),
+        ])
+        .with_metadata([("pandas".to_string(), pandas.to_string())].into());
         write_parquet(&path, Arc::new(schema), vec![Arc::new(idx), Arc::new(names)])
     }
 
     fn write_episodes(&self) -> Result<()> {
         let path = self.root.join("meta/episodes/chunk-000/file-000.parquet");
         let e = &self.episodes;
-        let i64col = |f: &dyn Fn(&EpisodeRow) -> i64| -> ArrayRef { Arc::new(Int64Array::from(e.iter().map(f).collect::<Vec<_>>())) };
+        let i64col = |f: &dyn Fn(&EpisodeRow) -> i64| -> ArrayRef {
+            Arc::new(Int64Array::from(e.iter().map(f).collect::<Vec<_>>()))
+        };
         let mut fields = vec![Field::new("episode_index", DataType::Int64, true)];
         let mut cols = vec![i64col(&|r| r.index as i64)];
         let mut tb = ListBuilder::new(StringBuilder::new());

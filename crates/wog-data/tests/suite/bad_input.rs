@@ -1,14 +1,12 @@
 //! Bad input gives one error line naming the file and the problem: a missing video file, a parquet missing a
 //! column, a corrupt mp4, NaN actions, stats that do not match the action dim.
 
-
-
 use std::path::Path;
 use std::sync::Arc;
 
+use crate::common::*;
 use arrow_array::{ArrayRef, Float32Array, Int64Array, RecordBatch};
 use arrow_schema::{DataType, Field, Schema};
-use crate::common::*;
 use wog_data::{LeRobotDataset, NormStats};
 
 fn one_line(e: &str) {

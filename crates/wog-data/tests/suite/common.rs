@@ -1,7 +1,6 @@
 //! Shared helpers: a small synthetic dataset written with our own writer.
 #![allow(dead_code)]
 
-
 use std::path::Path;
 
 use serde_json::json;
@@ -30,8 +29,14 @@ pub fn action(ep: usize, i: usize) -> [f32; 3] {
 
 pub fn features() -> Features {
     Features(vec![
-        ("observation.image".into(), Feature { dtype: "image".into(), shape: vec![H, W, 3], names: json!(null), info: None }),
-        ("action".into(), Feature { dtype: "float32".into(), shape: vec![3], names: json!(["x", "y", "g"]), info: None }),
+        (
+            "observation.image".into(),
+            Feature { dtype: "image".into(), shape: vec![H, W, 3], names: json!(null), info: None },
+        ),
+        (
+            "action".into(),
+            Feature { dtype: "float32".into(), shape: vec![3], names: json!(["x", "y", "g"]), info: None },
+        ),
     ])
 }
 

@@ -1,8 +1,6 @@
 //! The loader is deterministic given a seed (whatever the worker count) and resumes exactly at a position; the
 //! feature cache is read instead of decoding and is rebuilt when stale.
 
-
-
 use std::sync::Arc;
 
 use crate::common::*;
@@ -84,10 +82,12 @@ fn feature_cache_is_used_and_rebuilt_when_stale() {
         encoder(f)
     };
     let (cache, built) =
-        FeatureCache::open_or_build(&cdir, &ds, "observation.image", "toy", "abc123", (2, 3), 4, &mut enc, None).unwrap();
+        FeatureCache::open_or_build(&cdir, &ds, "observation.image", "toy", "abc123", (2, 3), 4, &mut enc, None)
+            .unwrap();
     assert!(built);
     let (_, built) =
-        FeatureCache::open_or_build(&cdir, &ds, "observation.image", "toy", "abc123", (2, 3), 4, &mut enc, None).unwrap();
+        FeatureCache::open_or_build(&cdir, &ds, "observation.image", "toy", "abc123", (2, 3), 4, &mut enc, None)
+            .unwrap();
     assert!(!built, "a valid cache is reused");
     assert_eq!(calls, 16, "the encoder ran once per frame");
     // Other weights: stale.

@@ -1,8 +1,6 @@
 //! Writer -> reader round trips: PNG identical, mp4 (h264 and AV1) within codec tolerance; several episodes per
 //! video file and data files rolling over keep every frame where it belongs.
 
-
-
 use crate::common::*;
 use wog_data::lerobot::{EncodeOptions, ImageStorage, VideoCodec};
 use wog_data::LeRobotDataset;

@@ -1,8 +1,6 @@
 //! WoG samples at episode boundaries: chunks never cross into the next episode, masks and clamps are right at
 //! the last steps; normalisation round trip; human (no-action) and transformed (UMI-style) sources.
 
-
-
 use crate::common::*;
 use wog_data::norm::{normalise, unnormalise};
 use wog_data::{build_sample, ActionTransform, LeRobotDataset, NormMode, SampleSpec};
