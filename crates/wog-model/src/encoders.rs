@@ -1,0 +1,365 @@
+//! The registry of vision encoders by architecture name, the frozen encoders of the future branch, and
+//! the assembly of the VLM from its config.
+//!
+//! Frozen encoders live in their own [`VarStore`] (never trained, never saved with the policy) and
+//! are fingerprinted so cached features are keyed by the exact weights.
+
+use crate::config::{EncoderSpec, FutureConfig, LmSpec, TokenizerSpec, VlmConfig};
+use crate::vlm::{TextTokenizer, Vlm};
+use crate::{PolicyError, Result};
+use wog_lm::LlamaConfig;
+use wog_nn::{Device, Kind, Path, Tensor, VarStore};
+use wog_vision::{
+    Dinov2Config, Dinov2Model, FeatureLayer, PrismaticVision, PrismaticVisionConfig, SiglipVisionConfig,
+    SiglipVisionModel, VisionEncoder, WanVaeConfig, WanVaeEncoder,
+};
+
+/// Architecture names the registry knows, with what they are.
+pub const ARCHES: &[(&str, &str)] = &[
+    ("dinov2-tiny", "DINOv2-type ViT, 32 wide, 2 layers, patch 8 (tests)"),
+    ("dinov2-vits14", "DINOv2 ViT-S/14 (22M)"),
+    ("dinov2-vitb14", "DINOv2 ViT-B/14 (86M)"),
+    ("dinov2-vitl14", "DINOv2 ViT-L/14 (304M)"),
+    ("dinov2-vitl14-reg4", "DINOv2 ViT-L/14 with 4 registers (304M): the paper's DINO"),
+    ("dinov2-hf", "an HF Dinov2Model folder given by `weights` (its config.json decides the shape)"),
+    ("siglip-tiny", "SigLIP-type ViT for tests"),
+    ("siglip-b16", "SigLIP ViT-B/16 @224"),
+    ("siglip-so400m-14", "SigLIP So400m/14 @224 (≈400M): the paper's SigLIP"),
+    ("siglip-hf", "an HF SiglipVisionModel folder given by `weights`"),
+    ("wan-vae-tiny", "Wan 2.1 VAE encoder structure at base width 4 (tests)"),
+    ("wan-vae-2.1", "the Wan 2.1 VAE encoder (53.6M); takes [current, futures…] as one clip"),
+    ("prismatic-tiny", "OpenVLA-layout fused towers (timm DINO-reg + SigLIP) at test width; VLM only"),
+    ("prismatic-dinosiglip-224", "OpenVLA-7B's fused DINOv2 ViT-L/14-reg4 + SigLIP So400m/14 @224; VLM only"),
+];
+
+fn siglip_config(spec: &EncoderSpec) -> Result<Option<SiglipVisionConfig>> {
+    Ok(Some(match spec.arch.as_str() {
+        "siglip-tiny" => SiglipVisionConfig::tiny(),
+        "siglip-b16" => SiglipVisionConfig::base_patch16_224(),
+        "siglip-so400m-14" => SiglipVisionConfig::so400m_patch14_224(),
+        "siglip-hf" => {
+            let dir = spec.weights.as_ref().ok_or_else(|| {
+                PolicyError::Config(format!("encoder `{}`: arch siglip-hf needs `weights`", spec.name))
+            })?;
+            wog_vision::checkpoint::read_json(dir.join("config.json"))?
+        }
+        _ => return Ok(None),
+    }))
+}
+
+fn vae_config(spec: &EncoderSpec) -> Option<WanVaeConfig> {
+    match spec.arch.as_str() {
+        "wan-vae-tiny" => Some(WanVaeConfig::tiny()),
+        "wan-vae-2.1" => Some(WanVaeConfig::wan21()),
+        _ => None,
+    }
+}
+
+fn prismatic_config(spec: &EncoderSpec) -> Option<PrismaticVisionConfig> {
+    match spec.arch.as_str() {
+        "prismatic-tiny" => Some(PrismaticVisionConfig::tiny()),
+        "prismatic-dinosiglip-224" => Some(PrismaticVisionConfig::dinosiglip_224()),
+        _ => None,
+    }
+}
+
+fn dinov2_config(spec: &EncoderSpec) -> Result<Option<Dinov2Config>> {
+    Ok(Some(match spec.arch.as_str() {
+        "dinov2-tiny" => Dinov2Config::tiny(),
+        "dinov2-vits14" => Dinov2Config::vit_s14(),
+        "dinov2-vitb14" => Dinov2Config::vit_b14(),
+        "dinov2-vitl14" => Dinov2Config::vit_l14(),
+        "dinov2-vitl14-reg4" => Dinov2Config::vit_l14_reg4(),
+        "dinov2-hf" => {
+            let dir = spec.weights.as_ref().ok_or_else(|| {
+                PolicyError::Config(format!(
+                    "encoder `{}`: arch dinov2-hf needs `weights` (an HF Dinov2Model folder)",
+                    spec.name
+                ))
+            })?;
+            Dinov2Config::from_json_file(dir.join("config.json"))?
+        }
+        _ => return Ok(None),
+    }))
+}
+
+fn unknown_arch(spec: &EncoderSpec) -> PolicyError {
+    let known: Vec<&str> = ARCHES.iter().map(|a| a.0).collect();
+    PolicyError::Config(format!("encoder `{}`: unknown arch `{}` (known: {})", spec.name, spec.arch, known.join(", ")))
+}
+
+/// Builds one encoder under `vs` (random weights; see [`load_encoder_weights`]).
+pub fn build_encoder(vs: Path, spec: &EncoderSpec) -> Result<Box<dyn VisionEncoder>> {
+    let layer = if spec.second_to_last { FeatureLayer::Penultimate } else { FeatureLayer::Last };
+    if let Some(cfg) = dinov2_config(spec)? {
+        return Ok(Box::new(Dinov2Model::new(vs, &cfg)?.with_feature_layer(layer)));
+    }
+    if let Some(cfg) = siglip_config(spec)? {
+        return Ok(Box::new(SiglipVisionModel::new(vs, &cfg)?.with_feature_layer(layer)));
+    }
+    if let Some(cfg) = prismatic_config(spec) {
+        return Ok(Box::new(PrismaticVision::new(vs, &cfg)?));
+    }
+    if let Some(cfg) = vae_config(spec) {
+        return Ok(Box::new(WanVaeEncoder::new(vs, &cfg)?));
+    }
+    Err(unknown_arch(spec))
+}
+
+/// Analytic parameter count of an encoder architecture (no allocation).
+pub fn encoder_num_params(spec: &EncoderSpec) -> Result<u64> {
+    if let Some(cfg) = dinov2_config(spec)? {
+        return Ok(cfg.num_params());
+    }
+    if let Some(cfg) = siglip_config(spec)? {
+        return Ok(cfg.num_params());
+    }
+    if let Some(cfg) = prismatic_config(spec) {
+        return Ok(cfg.num_params());
+    }
+    if let Some(cfg) = vae_config(spec) {
+        return Ok(cfg.num_params());
+    }
+    Err(unknown_arch(spec))
+}
+
+/// (feature width, tokens for a size×size input) of an encoder architecture, without allocating it.
+pub fn encoder_shape(spec: &EncoderSpec, size: i64) -> Result<(i64, i64)> {
+    if let Some(cfg) = dinov2_config(spec)? {
+        let g = size / cfg.patch_size;
+        return Ok((cfg.hidden_size, g * g));
+    }
+    if let Some(cfg) = siglip_config(spec)? {
+        let g = size / cfg.patch_size;
+        return Ok((cfg.hidden_size, g * g));
+    }
+    if let Some(cfg) = prismatic_config(spec) {
+        let g = size / cfg.featurizer.patch_size;
+        return Ok((cfg.dim(), g * g));
+    }
+    if vae_config(spec).is_some() {
+        return Ok((16, (size / 8) * (size / 8)));
+    }
+    Err(unknown_arch(spec))
+}
+
+/// Loads `spec.weights` (an HF folder or safetensors file) into the variables under `var_prefix`.
+pub fn load_encoder_weights(vs: &VarStore, var_prefix: &str, spec: &EncoderSpec) -> Result<()> {
+    let Some(w) = &spec.weights else { return Ok(()) };
+    let paths = wog_vision::checkpoint::resolve(w)?;
+    let files = wog_vision::checkpoint::open_all(&paths.weights)?;
+    let file_prefix = ["", "dinov2.", "backbone.", "vision_model."]
+        .into_iter()
+        .find(|p| files.iter().any(|f| f.names().iter().any(|n| n.starts_with(p) && n.ends_with("cls_token"))))
+        .unwrap_or("");
+    wog_nn::io::load_mapped(vs, &files, |n| n.strip_prefix(var_prefix).map(|rest| format!("{file_prefix}{rest}")))?;
+    Ok(())
+}
+
+/// One frozen encoder and the resolution it sees. `clip`: the encoder takes [current, futures…] as one
+/// video clip (the Wan VAE) instead of each future frame alone.
+struct Frozen {
+    name: String,
+    enc: FrozenKind,
+    image_size: i64,
+}
+
+enum FrozenKind {
+    PerFrame(Box<dyn VisionEncoder>),
+    Clip(WanVaeEncoder),
+}
+
+impl FrozenKind {
+    fn as_encoder(&self) -> &dyn VisionEncoder {
+        match self {
+            FrozenKind::PerFrame(e) => e.as_ref(),
+            FrozenKind::Clip(v) => v,
+        }
+    }
+}
+
+/// The frozen vision foundation models of the future branch.
+pub struct FrozenEncoders {
+    pub vs: VarStore,
+    encs: Vec<Frozen>,
+    /// Fingerprint of every frozen weight (keys the feature cache).
+    pub fingerprint: String,
+}
+
+impl FrozenEncoders {
+    /// `default_size`: the resolution frames are resized to when a spec gives none.
+    pub fn new(cfg: &FutureConfig, default_size: i64, device: Device) -> Result<Self> {
+        let vs = VarStore::new(device);
+        let mut encs = Vec::new();
+        for spec in &cfg.encoders {
+            let path = &vs.root() / "encoders" / &spec.name;
+            let enc = match vae_config(spec) {
+                Some(c) => FrozenKind::Clip(WanVaeEncoder::new(path, &c)?),
+                None => FrozenKind::PerFrame(build_encoder(path, spec)?),
+            };
+            load_encoder_weights(&vs, &format!("encoders.{}.", spec.name), spec)?;
+            encs.push(Frozen { name: spec.name.clone(), enc, image_size: spec.image_size.unwrap_or(default_size) });
+        }
+        let mut vs = vs;
+        vs.freeze();
+        let fingerprint = wog_nn::params::fingerprint(&vs);
+        Ok(Self { vs, encs, fingerprint })
+    }
+
+    /// Feature width of each encoder, in config order.
+    pub fn dims(&self) -> Vec<i64> {
+        self.encs.iter().map(|e| e.enc.as_encoder().dim()).collect()
+    }
+
+    /// (name, frames, tokens per frame, dim) of each encoder's output for `num_frames` future frames.
+    pub fn shapes(&self, num_frames: usize) -> Vec<(String, i64, i64, i64)> {
+        self.encs
+            .iter()
+            .map(|e| {
+                let enc = e.enc.as_encoder();
+                let per_frame = enc.num_tokens(e.image_size, e.image_size);
+                let frames = match e.enc {
+                    FrozenKind::Clip(_) => 1 + num_frames as i64 / 4,
+                    FrozenKind::PerFrame(_) => num_frames as i64,
+                };
+                (e.name.clone(), frames, per_frame, enc.dim())
+            })
+            .collect()
+    }
+
+    /// current [b, 3, H, W], future [b, F, 3, H, W] in [0, 1] -> one [b, F, tokens, dim] per encoder (no grad).
+    /// The VAE sees the clip [current, futures…] (T = 1 + F) and yields 1 + F/4 latent frames.
+    pub fn features(&self, current: &Tensor, future: &Tensor) -> Result<Vec<Tensor>> {
+        let _g = wog_nn::no_grad_guard();
+        let (b, f) = (future.size()[0], future.size()[1]);
+        let frames = future.flatten(0, 1).to_kind(Kind::Float);
+        let mut out = Vec::with_capacity(self.encs.len());
+        for e in &self.encs {
+            if let FrozenKind::Clip(vae) = &e.enc {
+                let clip = Tensor::cat(&[current.to_kind(Kind::Float).unsqueeze(1), future.to_kind(Kind::Float)], 1);
+                let s = e.image_size;
+                let clip = resize(&clip.flatten(0, 1), s).view([b, f + 1, 3, s, s]);
+                let tokens = vae.encode_clip(&clip)?;
+                let lat = 1 + f / 4;
+                let t = tokens.size();
+                out.push(tokens.view([b, lat, t[1] / lat, t[2]]));
+                continue;
+            }
+            let x = resize(&frames, e.image_size);
+            let feats = e.enc.as_encoder().try_encode(&x)?;
+            let s = feats.size();
+            out.push(feats.view([b, f, s[1], s[2]]));
+        }
+        Ok(out)
+    }
+
+    pub fn names(&self) -> Vec<String> {
+        self.encs.iter().map(|e| e.name.clone()).collect()
+    }
+}
+
+/// Bilinear resize of [n, 3, H, W] to size×size (identity when already that size).
+pub fn resize(x: &Tensor, size: i64) -> Tensor {
+    let s = x.size();
+    if s[2] == size && s[3] == size {
+        x.shallow_clone()
+    } else {
+        x.upsample_bilinear2d([size, size], false, None, None)
+    }
+}
+
+/// Weights the VLM needs after allocation: (variable prefix, encoder spec) for each tower with weights.
+pub struct VlmWeights {
+    towers: Vec<(String, EncoderSpec)>,
+    lm: Option<std::path::PathBuf>,
+}
+
+fn tower_name(i: usize) -> &'static str {
+    if i == 0 {
+        "featurizer"
+    } else {
+        "fused_featurizer"
+    }
+}
+
+/// LM shape of a spec (reads config.json for HF folders).
+pub fn lm_config(spec: &LmSpec) -> Result<LlamaConfig> {
+    Ok(match spec {
+        LmSpec::Scratch {
+            hidden_size,
+            intermediate_size,
+            num_layers,
+            num_heads,
+            num_kv_heads,
+            vocab_size,
+            rope_theta,
+        } => {
+            let mut c = LlamaConfig::tiny();
+            c.hidden_size = *hidden_size;
+            c.intermediate_size = *intermediate_size;
+            c.num_hidden_layers = *num_layers;
+            c.num_attention_heads = *num_heads;
+            c.num_key_value_heads = *num_kv_heads;
+            c.head_dim = hidden_size / num_heads;
+            c.vocab_size = *vocab_size;
+            c.rope_theta = *rope_theta;
+            c
+        }
+        LmSpec::Hf { path } => LlamaConfig::from_file(path.join("config.json"))?,
+        LmSpec::Llama2_7b => LlamaConfig::llama2_7b(),
+        LmSpec::Gguf { .. } => return Err(PolicyError::Config("vlm.lm: GGUF source is not wired yet".into())),
+    })
+}
+
+fn tokenizer(spec: &TokenizerSpec) -> Result<TextTokenizer> {
+    match spec {
+        TokenizerSpec::Bytes => Ok(TextTokenizer::Bytes(wog_lm::tokenizer::ByteTokenizer)),
+        other => Err(PolicyError::Config(format!("vlm.tokenizer: {other:?} is not wired yet"))),
+    }
+}
+
+/// Builds the VLM under `vs` (= the policy's `vlm` path) with random weights; returns what to load.
+pub fn build_vlm(vs: Path, cfg: &VlmConfig) -> Result<(Vlm, VlmWeights)> {
+    if cfg.vision.is_empty() || cfg.vision.len() > 2 {
+        return Err(PolicyError::Config(format!("vlm.vision: got {} towers, expected 1 or 2", cfg.vision.len())));
+    }
+    let mut towers = Vec::new();
+    let mut weights = Vec::new();
+    for (i, spec) in cfg.vision.iter().enumerate() {
+        // OpenVLA's fused towers are one module at `vision_backbone` (featurizer + fused_featurizer).
+        let (path, prefix) = if prismatic_config(spec).is_some() {
+            if cfg.vision.len() != 1 {
+                return Err(PolicyError::Config(
+                    "vlm.vision: a prismatic-* tower already fuses two towers; give it alone".into(),
+                ));
+            }
+            (&vs / "vision_backbone", "vlm.vision_backbone.".to_string())
+        } else {
+            (&vs / "vision_backbone" / tower_name(i), format!("vlm.vision_backbone.{}.", tower_name(i)))
+        };
+        towers.push(build_encoder(path, spec)?);
+        if spec.weights.is_some() {
+            weights.push((prefix, spec.clone()));
+        }
+    }
+    let lm_cfg = lm_config(&cfg.lm)?;
+    let lm_path = match &cfg.lm {
+        LmSpec::Hf { path } => Some(path.clone()),
+        _ => None,
+    };
+    let vlm = Vlm::new(vs, cfg, towers, lm_cfg, tokenizer(&cfg.tokenizer)?)?;
+    Ok((vlm, VlmWeights { towers: weights, lm: lm_path }))
+}
+
+/// Loads pretrained tower and LM weights named by the config into the policy's store.
+pub fn load_vlm_weights(vs: &VarStore, _cfg: &VlmConfig, w: VlmWeights) -> Result<()> {
+    for (prefix, spec) in &w.towers {
+        load_encoder_weights(vs, prefix, spec)?;
+    }
+    if let Some(dir) = &w.lm {
+        let paths = wog_vision::checkpoint::resolve(dir)?;
+        let files = wog_vision::checkpoint::open_all(&paths.weights)?;
+        wog_nn::io::load_mapped(vs, &files, |n| n.strip_prefix("vlm.language_model.").map(str::to_string))?;
+    }
+    Ok(())
+}

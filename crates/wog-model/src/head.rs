@@ -1,0 +1,207 @@
+//! DiT action head with rectified flow.
+//!
+//! **Time convention (rectified flow).** τ ∈ [0, 1]; **τ = 0 is pure noise, τ = 1 is the data**:
+//! `x_τ = τ·A + (1 − τ)·ε`, ε ~ N(0, I). The network predicts the velocity `v = dx_τ/dτ = A − ε`.
+//! Sampling integrates from τ = 0 (noise) to τ = 1 (actions) with `steps` Euler steps.
+//!
+//! Architecture: action tokens (one per step of the chunk) + learned positions; every block applies
+//! adaLN-Zero-modulated self-attention over the action tokens (modulated by the timestep embedding),
+//! **cross-attention to the condition tokens** (`[z; O^c]` in stage I, `[z]` in stage II and at
+//! inference) and a modulated MLP. Names follow CogACT's DiT (`x_embedder`, `t_embedder`,
+//! `z_embedder`, `positional_embedding`, `blocks.N`, `final_layer`).
+
+use crate::config::HeadConfig;
+use wog_nn::attention::{Attention, AttnConfig, AttnNames};
+use wog_nn::layers::{sinusoidal_embedding, Activation, LayerNorm, Linear, Mlp};
+use wog_nn::{Init, Kind, Path, Tensor};
+
+const FREQ_DIM: i64 = 256;
+
+/// Timestep embedder: sinusoidal(256) → Linear → SiLU → Linear.
+#[derive(Debug)]
+struct TimestepEmbedder {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl TimestepEmbedder {
+    fn new(vs: Path, hidden: i64) -> Self {
+        Self {
+            fc1: Linear::new(&vs / "mlp" / "0", FREQ_DIM, hidden, true),
+            fc2: Linear::new(&vs / "mlp" / "2", hidden, hidden, true),
+        }
+    }
+
+    /// τ [batch] in [0, 1] -> [batch, hidden]. τ is scaled by 1000 so the sinusoid sees DiT's usual range.
+    fn forward(&self, tau: &Tensor) -> Tensor {
+        let emb = sinusoidal_embedding(&(tau * 1000.0), FREQ_DIM, 10_000.0);
+        self.fc2.forward(&self.fc1.forward(&emb).silu())
+    }
+
+    fn num_params(hidden: i64) -> u64 {
+        Linear::num_params(FREQ_DIM, hidden, true) + Linear::num_params(hidden, hidden, true)
+    }
+}
+
+/// One DiT block: modulated self-attention, cross-attention to the conditions, modulated MLP.
+#[derive(Debug)]
+struct DitBlock {
+    norm1: LayerNorm,
+    attn: Attention,
+    norm2: LayerNorm,
+    cross_attn: Attention,
+    norm3: LayerNorm,
+    mlp: Mlp,
+    ada_ln: Linear,
+}
+
+fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Tensor {
+    x * (scale.unsqueeze(1) + 1.0) + shift.unsqueeze(1)
+}
+
+impl DitBlock {
+    fn new(vs: Path, h: i64, heads: i64, mlp_ratio: f64) -> Self {
+        let dev = vs.device();
+        let mlp_hidden = (h as f64 * mlp_ratio) as i64;
+        Self {
+            norm1: LayerNorm::no_affine(h, 1e-6, dev),
+            attn: Attention::new(&vs / "attn", AttnConfig::self_attn(h, heads), AttnNames::PROJ),
+            norm2: LayerNorm::new(&vs / "norm2", h, 1e-6),
+            cross_attn: Attention::new(&vs / "cross_attn", AttnConfig::self_attn(h, heads), AttnNames::PROJ),
+            norm3: LayerNorm::no_affine(h, 1e-6, dev),
+            mlp: Mlp::new(&vs / "mlp", h, mlp_hidden, Activation::GeluTanh),
+            ada_ln: Linear::zeros(&vs / "adaLN_modulation" / "1", h, 6 * h, true),
+        }
+    }
+
+    fn num_params(h: i64, mlp_ratio: f64) -> u64 {
+        let mlp_hidden = (h as f64 * mlp_ratio) as i64;
+        2 * AttnConfig::self_attn(h, 1).num_params()
+            + LayerNorm::num_params(h)
+            + Mlp::num_params(h, mlp_hidden, h)
+            + Linear::num_params(h, 6 * h, true)
+    }
+
+    /// x [b, n, h], cond [b, m, h], t [b, h] -> [b, n, h]
+    fn forward(&self, x: &Tensor, cond: &Tensor, t: &Tensor) -> Tensor {
+        let m = self.ada_ln.forward(&t.silu()).chunk(6, -1);
+        let (sh1, sc1, g1, sh2, sc2, g2) = (&m[0], &m[1], &m[2], &m[3], &m[4], &m[5]);
+        let x = x + g1.unsqueeze(1) * self.attn.forward_self(&modulate(&self.norm1.forward(x), sh1, sc1), None);
+        let x = &x + self.cross_attn.forward_cross(&self.norm2.forward(&x), cond, None);
+        &x + g2.unsqueeze(1) * self.mlp.forward(&modulate(&self.norm3.forward(&x), sh2, sc2))
+    }
+}
+
+/// The DiT action head: predicts the rectified-flow velocity of a whole action chunk.
+#[derive(Debug)]
+pub struct DitHead {
+    pub cfg: HeadConfig,
+    x_embedder: Linear,
+    t_embedder: TimestepEmbedder,
+    z_embedder: Linear,
+    c_embedder: Linear,
+    /// [horizon, hidden]
+    positional_embedding: Tensor,
+    /// [1 + max condition tokens, hidden]: position/type of each condition token (z first).
+    cond_embedding: Tensor,
+    blocks: Vec<DitBlock>,
+    final_norm: LayerNorm,
+    final_ada_ln: Linear,
+    final_linear: Linear,
+}
+
+impl DitHead {
+    /// `z_dim`: width of the VLM's cognition feature; `c_dim`: width of one condition token (32).
+    pub fn new(vs: Path, cfg: &HeadConfig, z_dim: i64, c_dim: i64, max_cond_tokens: i64) -> Self {
+        let h = cfg.hidden_size;
+        let init = Init::Randn { mean: 0.0, stdev: 0.02 };
+        Self {
+            cfg: cfg.clone(),
+            x_embedder: Linear::new(&vs / "x_embedder", cfg.action_dim, h, true),
+            t_embedder: TimestepEmbedder::new(&vs / "t_embedder", h),
+            z_embedder: Linear::new(&vs / "z_embedder", z_dim, h, true),
+            c_embedder: Linear::new(&vs / "c_embedder", c_dim, h, true),
+            positional_embedding: vs.var("positional_embedding", &[cfg.horizon, h], init),
+            cond_embedding: vs.var("cond_embedding", &[1 + max_cond_tokens, h], init),
+            blocks: (0..cfg.depth)
+                .map(|i| DitBlock::new(&vs / "blocks" / i, h, cfg.num_heads, cfg.mlp_ratio))
+                .collect(),
+            final_norm: LayerNorm::no_affine(h, 1e-6, vs.device()),
+            final_ada_ln: Linear::zeros(&vs / "final_layer" / "adaLN_modulation" / "1", h, 2 * h, true),
+            final_linear: Linear::zeros(&vs / "final_layer" / "linear", h, cfg.action_dim, true),
+        }
+    }
+
+    /// Analytic parameter count (checked against the allocated count in tests).
+    pub fn num_params(cfg: &HeadConfig, z_dim: i64, c_dim: i64, max_cond_tokens: i64) -> u64 {
+        let h = cfg.hidden_size;
+        Linear::num_params(cfg.action_dim, h, true)
+            + TimestepEmbedder::num_params(h)
+            + Linear::num_params(z_dim, h, true)
+            + Linear::num_params(c_dim, h, true)
+            + (cfg.horizon * h + (1 + max_cond_tokens) * h) as u64
+            + cfg.depth as u64 * DitBlock::num_params(h, cfg.mlp_ratio)
+            + Linear::num_params(h, 2 * h, true)
+            + Linear::num_params(h, cfg.action_dim, true)
+    }
+
+    /// Embeds the condition tokens. z [b, z_dim], oc [b, n, c_dim] (stage I) -> [b, 1 + n, hidden].
+    pub fn embed_conditions(&self, z: &Tensor, oc: Option<&Tensor>) -> Tensor {
+        let zt = self.z_embedder.forward(z).unsqueeze(1);
+        let tokens = match oc {
+            Some(oc) => Tensor::cat(&[zt, self.c_embedder.forward(oc)], 1),
+            None => zt,
+        };
+        let n = tokens.size()[1];
+        &tokens + self.cond_embedding.narrow(0, 0, n).unsqueeze(0).to_kind(tokens.kind())
+    }
+
+    /// Velocity prediction. x_tau [b, horizon, action_dim], tau [b], cond [b, m, hidden] -> [b, horizon, action_dim]
+    pub fn velocity(&self, x_tau: &Tensor, tau: &Tensor, cond: &Tensor) -> Tensor {
+        let t = self.t_embedder.forward(tau).to_kind(x_tau.kind());
+        let mut x = self.x_embedder.forward(x_tau) + self.positional_embedding.unsqueeze(0).to_kind(x_tau.kind());
+        for b in &self.blocks {
+            x = b.forward(&x, cond, &t);
+        }
+        let m = self.final_ada_ln.forward(&t.silu()).chunk(2, -1);
+        self.final_linear.forward(&modulate(&self.final_norm.forward(&x), &m[0], &m[1]))
+    }
+
+    /// Rectified-flow loss. actions [b, horizon, action_dim] (normalised), cond [b, m, hidden],
+    /// weight [b, horizon] (1 = supervised step: inside the episode and the sample has actions).
+    /// Returns the mean squared velocity error over supervised entries (0 when none are).
+    pub fn flow_loss(&self, actions: &Tensor, cond: &Tensor, weight: &Tensor) -> Tensor {
+        let b = actions.size()[0];
+        let tau = self.sample_tau(b, actions.device());
+        let noise = actions.randn_like();
+        let t3 = tau.view([b, 1, 1]);
+        let x_tau = &t3 * actions + (1.0 - &t3) * &noise;
+        let target = actions - &noise;
+        let v = self.velocity(&x_tau, &tau, cond).to_kind(Kind::Float);
+        let err = (v - target).pow_tensor_scalar(2).mean_dim(-1, false, Kind::Float);
+        let w = weight.to_kind(Kind::Float);
+        (err * &w).sum(Kind::Float) / w.sum(Kind::Float).clamp_min(1.0)
+    }
+
+    /// τ ~ the configured training distribution, [b].
+    fn sample_tau(&self, b: i64, device: wog_nn::Device) -> Tensor {
+        match self.cfg.tau_sampling {
+            crate::config::TauSampling::Uniform => Tensor::rand([b], (Kind::Float, device)),
+            crate::config::TauSampling::LogitNormal => Tensor::randn([b], (Kind::Float, device)).sigmoid(),
+        }
+    }
+
+    /// Euler sampler from noise (τ = 0) to actions (τ = 1). cond [b, m, hidden] -> [b, horizon, action_dim]
+    pub fn sample(&self, cond: &Tensor, steps: usize) -> Tensor {
+        let b = cond.size()[0];
+        let steps = steps.max(1);
+        let mut x = Tensor::randn([b, self.cfg.horizon, self.cfg.action_dim], (Kind::Float, cond.device()));
+        let dt = 1.0 / steps as f64;
+        for i in 0..steps {
+            let tau = Tensor::full([b], i as f64 * dt, (Kind::Float, cond.device()));
+            let v = self.velocity(&x.to_kind(cond.kind()), &tau, cond).to_kind(Kind::Float);
+            x = x + v * dt;
+        }
+        x
+    }
+}

@@ -1,0 +1,312 @@
+//! The policy: composes the VLM, the frozen encoders, the future encoder, the DiT head and the
+//! condition predictor; one `loss` for every objective and `act` from the current frame only.
+
+use crate::config::{ConditionTarget, PolicyConfig};
+use crate::encoders::{self, FrozenEncoders};
+use crate::future::FutureEncoder;
+use crate::head::DitHead;
+use crate::losses::{LossOutput, Objective};
+use crate::predictor::{cosine_loss, ConditionPredictor, TargetGroup};
+use crate::vlm::Vlm;
+use crate::{PolicyError, Result};
+use wog_nn::{Device, Kind, Tensor, VarStore};
+
+/// The future observations of a batch (training only; inference never sees them).
+#[derive(Debug)]
+pub enum FutureInput {
+    /// [b, F, 3, H, W] in [0, 1]: the frames at t+stride, …, t+F·stride. The VAE also gets the current frame first.
+    Frames(Tensor),
+    /// Precomputed frozen features (the feature cache), one [b, frames, tokens, dim] per encoder.
+    Features(Vec<Tensor>),
+}
+
+/// One training batch, already on the policy's device.
+#[derive(Debug)]
+pub struct PolicyBatch {
+    /// [b, 3, H, W] float in [0, 1]: the current frames.
+    pub images: Tensor,
+    pub instructions: Vec<String>,
+    /// [b, horizon, action_dim], normalised.
+    pub actions: Tensor,
+    /// [b, horizon]: 1 inside the episode, 0 for padding past its end.
+    pub action_mask: Tensor,
+    /// [b]: 0 for samples without actions (human videos): their action loss is masked.
+    pub has_actions: Tensor,
+    pub future: Option<FutureInput>,
+}
+
+pub struct Policy {
+    pub cfg: PolicyConfig,
+    /// Every trainable parameter: `vlm.*`, `future.*`, `head.*`, `predictor.*`.
+    pub vs: VarStore,
+    pub vlm: Vlm,
+    pub future: FutureEncoder,
+    pub head: DitHead,
+    pub predictor: ConditionPredictor,
+    /// Frozen foundation encoders, in a store of their own (never checkpointed with the policy).
+    pub frozen: FrozenEncoders,
+}
+
+impl Policy {
+    /// Builds the policy; parameters are random (seeded) unless the config names weights.
+    pub fn new(cfg: &PolicyConfig, device: Device, seed: u64) -> Result<Self> {
+        wog_nn::manual_seed(seed);
+        let frozen = FrozenEncoders::new(&cfg.future, cfg.vlm.image_size, device)?;
+        wog_nn::manual_seed(seed.wrapping_add(1));
+        let vs = VarStore::new(device);
+        let root = vs.root();
+        let (vlm, lm_weights) = encoders::build_vlm(&root / "vlm", &cfg.vlm)?;
+        let z_dim = vlm.lm_cfg.hidden_size;
+        let future = FutureEncoder::new(&root / "future", &cfg.future, &frozen.dims());
+        let oc_tokens = cfg.future.qformer.num_queries;
+        let head = DitHead::new(&root / "head", &cfg.head, z_dim, cfg.future.qformer.out_dim, oc_tokens);
+        let groups = Self::target_groups(cfg, &frozen);
+        let predictor = ConditionPredictor::new(&root / "predictor", &cfg.predictor, z_dim, &groups);
+        let policy = Self { cfg: cfg.clone(), vs, vlm, future, head, predictor, frozen };
+        encoders::load_vlm_weights(&policy.vs, &cfg.vlm, lm_weights)?;
+        Ok(policy)
+    }
+
+    /// The predictor's output groups for this config's target.
+    pub fn target_groups(cfg: &PolicyConfig, frozen: &FrozenEncoders) -> Vec<TargetGroup> {
+        match cfg.predictor.target {
+            ConditionTarget::Compressed => {
+                vec![TargetGroup {
+                    name: "oc".into(),
+                    tokens: cfg.future.qformer.num_queries,
+                    dim: cfg.future.qformer.out_dim,
+                }]
+            }
+            ConditionTarget::FullFeatures => frozen
+                .shapes(cfg.future.num_frames)
+                .into_iter()
+                .map(|(name, frames, tokens, dim)| TargetGroup { name, tokens: frames * tokens, dim })
+                .collect(),
+        }
+    }
+
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    /// Sets `requires_grad` from the objective (the one rule in [`Objective::trainable`]); returns the trainable count.
+    pub fn apply_objective(&self, obj: &Objective) -> usize {
+        wog_nn::params::set_trainable(&self.vs, |n| obj.trainable(n))
+    }
+
+    /// Checks a batch: shapes against the config, instructions, finite values. Names the bad input.
+    pub fn validate(&self, batch: &PolicyBatch) -> Result<()> {
+        let s = self.cfg.vlm.image_size;
+        let b = batch.images.size().first().copied().unwrap_or(0);
+        let h = &self.cfg.head;
+        wog_nn::check_shape("batch.images", &batch.images, &[-1, 3, s, s]).map_err(input)?;
+        wog_nn::check_shape("batch.actions", &batch.actions, &[b, h.horizon, h.action_dim]).map_err(input)?;
+        wog_nn::check_shape("batch.action_mask", &batch.action_mask, &[b, h.horizon]).map_err(input)?;
+        wog_nn::check_shape("batch.has_actions", &batch.has_actions, &[b]).map_err(input)?;
+        if batch.instructions.len() as i64 != b {
+            return Err(PolicyError::Input(format!(
+                "batch.instructions: got {}, expected {b}",
+                batch.instructions.len()
+            )));
+        }
+        if let Some(i) = batch.instructions.iter().position(|s| s.trim().is_empty()) {
+            return Err(PolicyError::Input(format!("batch.instructions[{i}]: empty, expected a task description")));
+        }
+        for (name, t) in [("batch.images", &batch.images), ("batch.actions", &batch.actions)] {
+            if !bool::try_from(t.isfinite().all()).unwrap_or(false) {
+                return Err(PolicyError::Input(format!("{name}: contains NaN or infinite values")));
+            }
+        }
+        if let Some(FutureInput::Frames(f)) = &batch.future {
+            let nf = self.cfg.future.num_frames as i64;
+            wog_nn::check_shape("batch.future", f, &[b, nf, 3, -1, -1]).map_err(input)?;
+            if !bool::try_from(f.isfinite().all()).unwrap_or(false) {
+                return Err(PolicyError::Input("batch.future: contains NaN or infinite values".into()));
+            }
+        }
+        Ok(())
+    }
+
+    /// The frozen features of the future frames (no gradient), one [b, frames, tokens, dim] per encoder.
+    pub fn future_features(&self, batch: &PolicyBatch) -> Result<Vec<Tensor>> {
+        match &batch.future {
+            Some(FutureInput::Features(f)) => Ok(f.iter().map(|t| t.to_device(self.device())).collect()),
+            Some(FutureInput::Frames(frames)) => self.frozen.features(&batch.images, frames),
+            None => Err(PolicyError::Input(
+                "batch.future: this objective needs the future frames or their cached features".into(),
+            )),
+        }
+    }
+
+    /// The loss of one batch under `obj` (L_I, L_II, vanilla or an ablation).
+    pub fn loss(&self, batch: &PolicyBatch, obj: &Objective) -> Result<LossOutput> {
+        self.validate(batch)?;
+        let out = self.vlm.forward(&batch.images, &batch.instructions, self.cfg.predictor.last_k)?;
+        let features = if obj.needs_future() { Some(self.future_features(batch)?) } else { None };
+        let oc = match (&features, obj.future_in_head) {
+            (Some(f), true) => Some(self.future.forward(f)?),
+            _ => None,
+        };
+        let cond = self.head.embed_conditions(&out.z, oc.as_ref());
+        let weight = batch.action_mask.to_kind(Kind::Float) * batch.has_actions.to_kind(Kind::Float).unsqueeze(-1);
+        let flow = self.head.flow_loss(&batch.actions, &cond, &weight);
+        let mut total = &flow * obj.flow_weight;
+        let (mut condition, mut per_token) = (None, None);
+        if obj.condition_loss {
+            let f = features.as_ref().expect("needs_future");
+            let targets = self.condition_targets(f)?;
+            let preds = self.predictor.forward(&out.tail);
+            let ones = Tensor::ones([batch.images.size()[0]], (Kind::Float, self.device()));
+            let mut loss_sum = Tensor::zeros([], (Kind::Float, self.device()));
+            let mut cos_all = Vec::new();
+            for (p, t) in preds.iter().zip(&targets) {
+                let (l, c) = cosine_loss(p, t, &ones);
+                loss_sum = loss_sum + l;
+                cos_all.push(c);
+            }
+            let l = loss_sum / targets.len() as f64;
+            total = total + &l * obj.condition_weight;
+            condition = Some(l);
+            per_token = Some(Tensor::cat(&cos_all, 0));
+        }
+        Ok(LossOutput { total, flow, condition, condition_cos_per_token: per_token })
+    }
+
+    /// Targets of the condition predictor, detached: O^c from the frozen future encoder, or the full features.
+    pub fn condition_targets(&self, features: &[Tensor]) -> Result<Vec<Tensor>> {
+        let _guard = wog_nn::no_grad_guard();
+        match self.cfg.predictor.target {
+            ConditionTarget::Compressed => Ok(vec![self.future.forward(features)?.detach()]),
+            ConditionTarget::FullFeatures => Ok(features
+                .iter()
+                .map(|f| {
+                    let s = f.size();
+                    f.reshape([s[0], s[1] * s[2], s[3]]).to_kind(Kind::Float).detach()
+                })
+                .collect()),
+        }
+    }
+
+    /// Predicted and target conditions for diagnostics: per-token cosine [tokens] over the batch.
+    pub fn condition_cosine(&self, batch: &PolicyBatch) -> Result<Tensor> {
+        let _guard = wog_nn::no_grad_guard();
+        let out = self.vlm.forward(&batch.images, &batch.instructions, self.cfg.predictor.last_k)?;
+        let targets = self.condition_targets(&self.future_features(batch)?)?;
+        let preds = self.predictor.forward(&out.tail);
+        let ones = Tensor::ones([batch.images.size()[0]], (Kind::Float, self.device()));
+        Ok(Tensor::cat(&preds.iter().zip(&targets).map(|(p, t)| cosine_loss(p, t, &ones).1).collect::<Vec<_>>(), 0))
+    }
+
+    /// Converts uint8 images [b, H, W, 3] (or one [H, W, 3]) to [b, 3, H, W] in [0, 1], checking the size.
+    pub fn prepare_images(&self, images: &Tensor) -> Result<Tensor> {
+        let images = if images.dim() == 3 { images.unsqueeze(0) } else { images.shallow_clone() };
+        let s = self.cfg.vlm.image_size;
+        wog_nn::check_shape("image", &images, &[-1, s, s, 3]).map_err(input)?;
+        if images.kind() != Kind::Uint8 {
+            return Err(PolicyError::Input(format!("image: got dtype {:?}, expected uint8", images.kind())));
+        }
+        Ok(images.to_device(self.device()).permute([0, 3, 1, 2]).to_kind(Kind::Float) / 255.0)
+    }
+
+    /// Acts from the current frame only: uint8 [H, W, 3] image + instruction -> [horizon, action_dim]
+    /// normalised actions (un-normalise with the checkpoint's stats). Nothing about the future can be passed.
+    pub fn act(&self, image: &Tensor, instruction: &str) -> Result<Tensor> {
+        Ok(self.act_batch(image, &[instruction.to_string()])?.squeeze_dim(0))
+    }
+
+    /// Batched [`Policy::act`]: images [b, H, W, 3] uint8 -> [b, horizon, action_dim].
+    pub fn act_batch(&self, images: &Tensor, instructions: &[String]) -> Result<Tensor> {
+        let _guard = wog_nn::no_grad_guard();
+        let images = self.prepare_images(images)?;
+        let out = self.vlm.forward(&images, instructions, self.cfg.predictor.last_k)?;
+        let cond = self.head.embed_conditions(&out.z, None);
+        Ok(self.head.sample(&cond, self.cfg.head.sample_steps))
+    }
+
+    /// Parameter count of the trainable store (allocated).
+    pub fn num_params(&self) -> u64 {
+        wog_nn::params::count(&self.vs)
+    }
+}
+
+fn input(e: wog_nn::NnError) -> PolicyError {
+    match e {
+        wog_nn::NnError::Shape(s) => PolicyError::Input(s),
+        e => PolicyError::Nn(e),
+    }
+}
+
+/// Parameter counts per box of Figure 2, computed from the config alone (nothing is allocated, so the
+/// paper-size presets can be counted on any machine).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamCount {
+    /// One entry per VLM vision tower.
+    pub vision: Vec<u64>,
+    pub projector: u64,
+    /// The LM body (`model.*`), without the LM head.
+    pub lm: u64,
+    /// The LM head a causal-LM checkpoint carries (not used by the policy).
+    pub lm_head: u64,
+    pub cognition: u64,
+    pub future: u64,
+    pub head: u64,
+    pub predictor: u64,
+    /// The frozen encoders of the future branch (not trained, not saved with the policy).
+    pub frozen: u64,
+}
+
+impl ParamCount {
+    /// What the policy's VLM allocates: towers + projector + LM body + cognition token.
+    pub fn vlm(&self) -> u64 {
+        self.vision.iter().sum::<u64>() + self.projector + self.lm + self.cognition
+    }
+    /// An OpenVLA-style checkpoint of this VLM: towers + projector + LM with its head.
+    pub fn openvla_checkpoint(&self) -> u64 {
+        self.vision.iter().sum::<u64>() + self.projector + self.lm + self.lm_head
+    }
+    /// All trainable parameters of the policy.
+    pub fn trainable(&self) -> u64 {
+        self.vlm() + self.future + self.head + self.predictor
+    }
+}
+
+/// Counts every module of a config analytically.
+pub fn count_params(cfg: &PolicyConfig) -> Result<ParamCount> {
+    let vision: Vec<u64> = cfg.vlm.vision.iter().map(encoders::encoder_num_params).collect::<Result<_>>()?;
+    let vision_dim: i64 = cfg
+        .vlm
+        .vision
+        .iter()
+        .map(|s| encoders::encoder_shape(s, cfg.vlm.image_size).map(|x| x.0))
+        .sum::<Result<i64>>()?;
+    let lm_cfg = encoders::lm_config(&cfg.vlm.lm)?;
+    let d = lm_cfg.hidden_size;
+    let mut dims = Vec::new();
+    let mut groups = Vec::new();
+    let mut frozen = 0;
+    for spec in &cfg.future.encoders {
+        let size = spec.image_size.unwrap_or(cfg.vlm.image_size);
+        let (dim, tokens) = encoders::encoder_shape(spec, size)?;
+        dims.push(dim);
+        groups.push(TargetGroup { name: spec.name.clone(), tokens: tokens * cfg.future.num_frames as i64, dim });
+        frozen += encoders::encoder_num_params(spec)?;
+    }
+    if cfg.predictor.target == ConditionTarget::Compressed {
+        groups = vec![TargetGroup {
+            name: "oc".into(),
+            tokens: cfg.future.qformer.num_queries,
+            dim: cfg.future.qformer.out_dim,
+        }];
+    }
+    Ok(ParamCount {
+        vision,
+        projector: crate::vlm::Projector::num_params(cfg.vlm.projector, vision_dim, d),
+        lm: lm_cfg.num_params_model(),
+        lm_head: lm_cfg.num_params() - lm_cfg.num_params_model(),
+        cognition: d as u64,
+        future: FutureEncoder::num_params(&cfg.future, &dims),
+        head: DitHead::num_params(&cfg.head, d, cfg.future.qformer.out_dim, cfg.future.qformer.num_queries),
+        predictor: ConditionPredictor::num_params(&cfg.predictor, d, &groups),
+        frozen,
+    })
+}

@@ -1,0 +1,219 @@
+//! Prismatic-style VLM backbone (OpenVLA's layout): vision tower(s) → MLP projector → causal LM.
+//!
+//! Prompt = `[image tokens][tokenized instruction][cognition token]`. The forward returns **z**, the
+//! last hidden state at the learnable cognition token (the last position), and the last `k` hidden
+//! states the condition predictor attends. Batches are left-padded, so the cognition token is always
+//! the last position; position ids come from the attention mask.
+//!
+//! Parameter names follow OpenVLA's checkpoint (`vision_backbone.featurizer.*`,
+//! `vision_backbone.fused_featurizer.*`, `projector.fc1/fc2/fc3`, `language_model.model.*`), under `vlm.`.
+
+use crate::config::{ProjectorKind, VlmConfig};
+use crate::{PolicyError, Result};
+use wog_lm::{LlamaConfig, LlamaModel};
+use wog_nn::layers::{Linear, INIT_STD};
+use wog_nn::{Init, Path, Tensor};
+use wog_vision::VisionEncoder;
+
+/// The instruction tokenizer (ids without BOS; [`TextTokenizer::bos_id`] is prepended by the prompt).
+#[derive(Debug, Clone)]
+pub enum TextTokenizer {
+    Bytes(wog_lm::tokenizer::ByteTokenizer),
+}
+
+impl TextTokenizer {
+    pub fn vocab_size(&self) -> usize {
+        match self {
+            TextTokenizer::Bytes(_) => wog_lm::tokenizer::ByteTokenizer::VOCAB_SIZE as usize,
+        }
+    }
+
+    pub fn encode(&self, text: &str) -> std::result::Result<Vec<i64>, String> {
+        match self {
+            TextTokenizer::Bytes(t) => Ok(t.encode(text)[1..].to_vec()),
+        }
+    }
+
+    pub fn bos_id(&self) -> Option<i64> {
+        match self {
+            TextTokenizer::Bytes(_) => Some(wog_lm::tokenizer::ByteTokenizer::BOS),
+        }
+    }
+}
+
+/// fc1 → GELU → fc2 (→ GELU → fc3 for fused towers).
+#[derive(Debug)]
+pub struct Projector {
+    fc: Vec<Linear>,
+}
+
+impl Projector {
+    pub fn new(vs: Path, kind: ProjectorKind, vision_dim: i64, lm_dim: i64) -> Self {
+        let fc = match kind {
+            ProjectorKind::GeluMlp => {
+                vec![Linear::new(&vs / "fc1", vision_dim, lm_dim, true), Linear::new(&vs / "fc2", lm_dim, lm_dim, true)]
+            }
+            ProjectorKind::FusedGeluMlp => vec![
+                Linear::new(&vs / "fc1", vision_dim, 4 * vision_dim, true),
+                Linear::new(&vs / "fc2", 4 * vision_dim, lm_dim, true),
+                Linear::new(&vs / "fc3", lm_dim, lm_dim, true),
+            ],
+        };
+        Self { fc }
+    }
+
+    pub fn num_params(kind: ProjectorKind, v: i64, d: i64) -> u64 {
+        match kind {
+            ProjectorKind::GeluMlp => Linear::num_params(v, d, true) + Linear::num_params(d, d, true),
+            ProjectorKind::FusedGeluMlp => {
+                Linear::num_params(v, 4 * v, true) + Linear::num_params(4 * v, d, true) + Linear::num_params(d, d, true)
+            }
+        }
+    }
+
+    /// [b, p, vision_dim] -> [b, p, lm_dim]
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let mut y = self.fc[0].forward(x);
+        for fc in &self.fc[1..] {
+            y = fc.forward(&y.gelu("none"));
+        }
+        y
+    }
+}
+
+/// What the VLM gives the rest of the policy.
+#[derive(Debug)]
+pub struct VlmOutput {
+    /// [b, lm_dim]: the cognition token's last hidden state.
+    pub z: Tensor,
+    /// [b, k, lm_dim]: the last k positions of the last hidden states (k = predictor.last_k).
+    pub tail: Tensor,
+}
+
+pub struct Vlm {
+    pub cfg: VlmConfig,
+    pub vision: Vec<Box<dyn VisionEncoder>>,
+    pub projector: Projector,
+    pub lm: LlamaModel,
+    pub lm_cfg: LlamaConfig,
+    /// [1, 1, lm_dim]
+    cognition_token: Tensor,
+    pub tokenizer: TextTokenizer,
+}
+
+impl std::fmt::Debug for Vlm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Vlm").field("towers", &self.vision.len()).field("lm", &self.lm_cfg).finish()
+    }
+}
+
+impl Vlm {
+    /// `vs` is the policy's `vlm` path; `vision` were built under `vs / "vision_backbone"`.
+    pub fn new(
+        vs: Path,
+        cfg: &VlmConfig,
+        vision: Vec<Box<dyn VisionEncoder>>,
+        lm_cfg: LlamaConfig,
+        tokenizer: TextTokenizer,
+    ) -> Result<Self> {
+        let vision_dim: i64 = vision.iter().map(|v| v.dim()).sum();
+        let d = lm_cfg.hidden_size;
+        if tokenizer.vocab_size() as i64 > lm_cfg.vocab_size {
+            return Err(PolicyError::Config(format!(
+                "vlm: tokenizer has {} tokens but the LM's vocab_size is {}",
+                tokenizer.vocab_size(),
+                lm_cfg.vocab_size
+            )));
+        }
+        Ok(Self {
+            cfg: cfg.clone(),
+            projector: Projector::new(&vs / "projector", cfg.projector, vision_dim, d),
+            lm: LlamaModel::new(&vs / "language_model" / "model", &lm_cfg),
+            cognition_token: vs.var("cognition_token", &[1, 1, d], Init::Randn { mean: 0.0, stdev: INIT_STD }),
+            vision,
+            lm_cfg,
+            tokenizer,
+        })
+    }
+
+    /// Number of image tokens the LM sees.
+    pub fn num_image_tokens(&self) -> i64 {
+        self.vision[0].num_tokens(self.cfg.image_size, self.cfg.image_size)
+    }
+
+    /// Token ids of one instruction in the prompt template (BOS first where the tokenizer has one).
+    pub fn prompt_ids(&self, instruction: &str) -> Result<Vec<i64>> {
+        let instruction = instruction.trim();
+        if instruction.is_empty() {
+            return Err(PolicyError::Input("instruction: got an empty string, expected a task description".into()));
+        }
+        let text = self.cfg.prompt.replace("{instruction}", &instruction.to_lowercase());
+        let mut ids = self.tokenizer.encode(&text).map_err(|e| PolicyError::Input(format!("instruction: {e}")))?;
+        ids.truncate(self.cfg.max_text_tokens);
+        if let Some(bos) = self.tokenizer.bos_id() {
+            ids.insert(0, bos);
+        }
+        Ok(ids)
+    }
+
+    /// Patch features of all towers, fused on channels. images [b, 3, H, W] in [0, 1] -> [b, p, Σ dim]
+    pub fn vision_features(&self, images: &Tensor) -> Result<Tensor> {
+        let feats: Vec<Tensor> = self.vision.iter().map(|v| v.encode(images)).collect();
+        let p = feats[0].size()[1];
+        if let Some(bad) = feats.iter().find(|f| f.size()[1] != p) {
+            return Err(PolicyError::Config(format!(
+                "vlm: fused vision towers give different token counts ({p} vs {}); use one patch grid",
+                bad.size()[1]
+            )));
+        }
+        Ok(Tensor::cat(&feats, -1))
+    }
+
+    /// images [b, 3, H, W] in [0, 1], one instruction per image -> z and the last-k hidden states.
+    pub fn forward(&self, images: &Tensor, instructions: &[String], last_k: i64) -> Result<VlmOutput> {
+        let b = images.size()[0];
+        if instructions.len() as i64 != b {
+            return Err(PolicyError::Input(format!(
+                "instructions: got {}, expected one per image ({b})",
+                instructions.len()
+            )));
+        }
+        let img = self.projector.forward(&self.vision_features(images)?);
+        let p = img.size()[1];
+        let device = img.device();
+        let ids: Vec<Vec<i64>> = instructions.iter().map(|s| self.prompt_ids(s)).collect::<Result<_>>()?;
+        let max_len = ids.iter().map(|v| v.len()).max().unwrap_or(0) as i64;
+        let total = p + max_len + 1;
+        let d = self.lm_cfg.hidden_size;
+        let cog = self.cognition_token.to_kind(img.kind());
+        let mut seqs = Vec::with_capacity(b as usize);
+        let mut mask = vec![0i64; (b * total) as usize];
+        for (i, row) in ids.iter().enumerate() {
+            let pad = max_len - row.len() as i64;
+            let text = self.lm.embed(&Tensor::from_slice(row).to_device(device).unsqueeze(0)).to_kind(img.kind());
+            let mut parts = Vec::with_capacity(4);
+            if pad > 0 {
+                parts.push(Tensor::zeros([1, pad, d], (img.kind(), device)));
+            }
+            parts.push(img.narrow(0, i as i64, 1));
+            parts.push(text);
+            parts.push(cog.shallow_clone());
+            seqs.push(Tensor::cat(&parts, 1));
+            for j in pad..total {
+                mask[i * total as usize + j as usize] = 1;
+            }
+        }
+        let embeds = Tensor::cat(&seqs, 0);
+        let mask = Tensor::from_slice(&mask).view([b, total]).to_device(device);
+        let out = self.lm.forward_embeds(&embeds, Some(&mask));
+        let h = out.last_hidden_state;
+        let z = h.select(1, total - 1);
+        let tail = h.narrow(1, total - last_k, last_k);
+        Ok(VlmOutput { z, tail })
+    }
+
+    /// Analytic parameter count of the projector + LM + cognition token (towers report their own).
+    pub fn num_params_without_vision(cfg: &VlmConfig, vision_dim: i64, lm: &LlamaConfig) -> u64 {
+        Projector::num_params(cfg.projector, vision_dim, lm.hidden_size) + lm.num_params_model() + lm.hidden_size as u64
+    }
+}
