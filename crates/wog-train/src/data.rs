@@ -1,0 +1,106 @@
+//! What the trainer reads: host-side batches from a source (the synthetic task or LeRobot mixtures),
+//! deterministic in (seed, position) and resumable at a position.
+
+use crate::synthetic::{SyntheticConfig, SyntheticSource};
+use crate::{Result, TrainError};
+use serde::{Deserialize, Serialize};
+use wog_model::{FutureInput, PolicyBatch};
+use wog_nn::{Device, Kind, Tensor};
+
+/// Where samples come from.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum DataConfig {
+    /// The built-in synthetic task (tests, benchmarks): a moving dot whose motion the future frames show.
+    Synthetic(SyntheticConfig),
+}
+
+/// One batch on the host, row-major.
+#[derive(Debug, Clone)]
+pub struct HostBatch {
+    pub batch: usize,
+    pub height: usize,
+    pub width: usize,
+    pub horizon: usize,
+    pub action_dim: usize,
+    /// [b, H, W, 3]
+    pub images: Vec<u8>,
+    pub instructions: Vec<String>,
+    /// [b, horizon, action_dim], normalised.
+    pub actions: Vec<f32>,
+    /// [b, horizon]
+    pub action_mask: Vec<f32>,
+    /// [b]
+    pub has_actions: Vec<f32>,
+    /// [b, F, H, W, 3]: future frames, when the source provides them.
+    pub future_frames: Option<(usize, Vec<u8>)>,
+    /// Dataset index of every sample (for per-dataset loss shares).
+    pub dataset: Vec<usize>,
+}
+
+impl HostBatch {
+    /// Moves the batch to `device` as the policy's input; images become [b, 3, H, W] in [0, 1].
+    pub fn to_policy_batch(&self, device: Device) -> PolicyBatch {
+        let (b, h, w) = (self.batch as i64, self.height as i64, self.width as i64);
+        let img = |data: &[u8], n: i64| {
+            Tensor::from_slice(data).view([n, h, w, 3]).to_device(device).permute([0, 3, 1, 2]).to_kind(Kind::Float)
+                / 255.0
+        };
+        let images = img(&self.images, b);
+        let future = self.future_frames.as_ref().map(|(f, data)| {
+            let f = *f as i64;
+            FutureInput::Frames(img(data, b * f).view([b, f, 3, h, w]))
+        });
+        PolicyBatch {
+            images,
+            instructions: self.instructions.clone(),
+            actions: Tensor::from_slice(&self.actions)
+                .view([b, self.horizon as i64, self.action_dim as i64])
+                .to_device(device),
+            action_mask: Tensor::from_slice(&self.action_mask).view([b, self.horizon as i64]).to_device(device),
+            has_actions: Tensor::from_slice(&self.has_actions).to_device(device),
+            future,
+        }
+    }
+}
+
+/// A deterministic stream of batches. `position` counts samples drawn; `seek` restores it exactly.
+pub trait BatchSource: Send {
+    fn next_batch(&mut self, size: usize) -> Result<HostBatch>;
+    fn position(&self) -> u64;
+    fn seek(&mut self, position: u64) -> Result<()>;
+    /// Names of the datasets, indexed by `HostBatch::dataset`.
+    fn dataset_names(&self) -> Vec<String>;
+    /// A source over held-out samples (for evaluation), if the data has a split.
+    fn held_out(&self) -> Option<Box<dyn BatchSource>>;
+    /// Normalisation statistics to store with checkpoints (JSON), if any.
+    fn norm_stats_json(&self) -> Option<String> {
+        None
+    }
+}
+
+/// Builds the source a config names.
+pub fn open_source(cfg: &DataConfig, seed: u64) -> Result<Box<dyn BatchSource>> {
+    match cfg {
+        DataConfig::Synthetic(c) => Ok(Box::new(SyntheticSource::new(c.clone(), seed, false))),
+    }
+}
+
+/// Checks that the source's shapes fit the model before the first step.
+pub fn check_fits(batch: &HostBatch, model: &wog_model::PolicyConfig) -> Result<()> {
+    if batch.height as i64 != model.vlm.image_size || batch.width as i64 != model.vlm.image_size {
+        return Err(TrainError::Config(format!(
+            "data gives {}x{} images but the model expects {s}x{s} (set vlm.image_size or the data's image size)",
+            batch.height,
+            batch.width,
+            s = model.vlm.image_size
+        )));
+    }
+    if batch.action_dim as i64 != model.head.action_dim || batch.horizon as i64 != model.head.horizon {
+        return Err(TrainError::Config(format!(
+            "data gives actions [{}, {}] but the model's head expects [{}, {}] (horizon, action_dim)",
+            batch.horizon, batch.action_dim, model.head.horizon, model.head.action_dim
+        )));
+    }
+    Ok(())
+}

@@ -1,0 +1,175 @@
+//! LeRobot datasets and mixtures as a training source, through `wog-data`'s prefetching loader.
+
+use crate::data::{BatchSource, HostBatch};
+use crate::{Result, TrainError};
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+use std::sync::Arc;
+use wog_data::{FeatureStats, Loader, LoaderConfig, Mixture, MixtureConfig, NormMode, SampleSpec};
+
+/// `[data] kind = "lerobot"`: one dataset (`dataset`) or a mixture file (`mixture`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LerobotConfig {
+    /// A single LeRobot dataset root.
+    #[serde(default)]
+    pub dataset: Option<PathBuf>,
+    /// A mixture TOML (`configs/mixtures/*.toml`); relative dataset paths resolve against `data_root`.
+    #[serde(default)]
+    pub mixture: Option<PathBuf>,
+    #[serde(default)]
+    pub data_root: Option<PathBuf>,
+    #[serde(default)]
+    pub sample: SampleSpec,
+    #[serde(default)]
+    pub loader: LoaderConfig,
+    /// Frozen-feature cache folder for the future frames (built by `wog cache build`); must match the
+    /// model's frozen encoder (checked by its fingerprint) or the run stops before the first step.
+    #[serde(default)]
+    pub feature_cache: Option<PathBuf>,
+}
+
+/// The normalisation a checkpoint carries, so inference can un-normalise (`norm_stats.json`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ActionNorm {
+    pub dataset: String,
+    pub action_key: String,
+    pub mode: NormMode,
+    pub stats: FeatureStats,
+}
+
+impl ActionNorm {
+    /// Un-normalises rows of actions in place.
+    pub fn unnormalise(&self, x: &mut [f32]) -> Result<()> {
+        wog_data::norm::unnormalise(&self.stats, self.mode, None, x).map_err(|e| TrainError::Data(e.to_string()))
+    }
+}
+
+pub struct LerobotSource {
+    cfg: LerobotConfig,
+    loader: Loader,
+    batches: u64,
+    batch_size: usize,
+}
+
+fn derr(e: wog_data::DataError) -> TrainError {
+    TrainError::Data(e.to_string())
+}
+
+impl LerobotSource {
+    pub fn open(cfg: &LerobotConfig, seed: u64, batch_size: usize) -> Result<Self> {
+        let mix = match (&cfg.dataset, &cfg.mixture) {
+            (Some(d), None) => Mixture::new(
+                MixtureConfig {
+                    name: d.display().to_string(),
+                    description: String::new(),
+                    mode: Default::default(),
+                    sample: None,
+                    datasets: vec![toml::from_str(&format!("name = {:?}\npath = {:?}", dataset_name(d), d.display().to_string()))
+                        .map_err(|e| TrainError::Config(e.to_string()))?],
+                },
+                None,
+            )
+            .map_err(derr)?,
+            (None, Some(m)) => Mixture::load(m).map_err(derr)?,
+            _ => return Err(TrainError::Config("data: give exactly one of data.dataset or data.mixture".into())),
+        };
+        let root = cfg.data_root.clone().unwrap_or_else(|| PathBuf::from("."));
+        let mut lc = cfg.loader.clone();
+        lc.batch_size = batch_size;
+        lc.seed = seed;
+        let mut loader = Loader::from_mixture(&mix, &root, &cfg.sample, lc.clone()).map_err(derr)?;
+        if let Some(dir) = &cfg.feature_cache {
+            loader = attach_cache(loader, dir, lc)?;
+        }
+        Ok(Self { cfg: cfg.clone(), loader, batches: 0, batch_size })
+    }
+}
+
+fn dataset_name(p: &std::path::Path) -> String {
+    p.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "dataset".into())
+}
+
+/// Re-creates the loader with every source reading its future frames from the cache under `dir`.
+fn attach_cache(loader: Loader, dir: &std::path::Path, lc: LoaderConfig) -> Result<Loader> {
+    let probs = loader.probs().to_vec();
+    let mut sources = Vec::new();
+    for s in loader.sources() {
+        let cache = wog_data::FeatureCache::open_existing(dir, &s.dataset).map_err(derr)?;
+        sources.push(wog_data::Source {
+            name: s.name.clone(),
+            dataset: s.dataset.clone(),
+            spec: s.spec.clone(),
+            has_actions: s.has_actions,
+            transform: s.transform.clone(),
+            stats: s.stats.clone(),
+            cache: Some(Arc::new(cache)),
+        });
+    }
+    drop(loader);
+    Loader::new(sources, probs, lc).map_err(derr)
+}
+
+impl BatchSource for LerobotSource {
+    fn next_batch(&mut self, size: usize) -> Result<HostBatch> {
+        if size != self.batch_size {
+            return Err(TrainError::Config(format!("lerobot source: batch size {size} != the loader's {}", self.batch_size)));
+        }
+        let b = self.loader.next_batch().map_err(derr)?;
+        self.batches += 1;
+        let n = b.batch_size;
+        let future_frames = (!b.future.is_empty()).then(|| (b.num_future, b.future));
+        let future_features = (!b.future_features.is_empty())
+            .then(|| (b.num_future, b.feature_shape.0, b.feature_shape.1, b.future_features));
+        Ok(HostBatch {
+            batch: n,
+            height: b.height,
+            width: b.width,
+            horizon: b.horizon,
+            action_dim: b.action_dim,
+            images: b.images,
+            instructions: b.instructions,
+            actions: b.actions,
+            action_mask: b.action_mask.iter().map(|&m| m as u8 as f32).collect(),
+            has_actions: b.has_actions.iter().map(|&m| m as u8 as f32).collect(),
+            future_frames,
+            future_features,
+            dataset: b.dataset_ids,
+        })
+    }
+
+    fn position(&self) -> u64 {
+        self.batches * self.batch_size as u64
+    }
+
+    fn seek(&mut self, position: u64) -> Result<()> {
+        self.batches = position / self.batch_size.max(1) as u64;
+        let seed = self.loader.state().seed;
+        self.loader.restore(wog_data::LoaderState { seed, position: self.batches }).map_err(derr)
+    }
+
+    fn dataset_names(&self) -> Vec<String> {
+        self.loader.sources().iter().map(|s| s.name.clone()).collect()
+    }
+
+    fn held_out(&self) -> Option<Box<dyn BatchSource>> {
+        None
+    }
+
+    fn norm_stats_json(&self) -> Option<String> {
+        let s = self.loader.sources().iter().find(|s| s.stats.is_some())?;
+        let n = ActionNorm {
+            dataset: s.name.clone(),
+            action_key: s.spec.action_key.clone(),
+            mode: s.spec.norm,
+            stats: s.stats.clone()?,
+        };
+        serde_json::to_string_pretty(&n).ok()
+    }
+}
+
+impl LerobotConfig {
+    pub fn describe(&self) -> String {
+        format!("{:?}", self.dataset.as_ref().or(self.mixture.as_ref()))
+    }
+}

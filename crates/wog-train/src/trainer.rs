@@ -1,0 +1,295 @@
+//! The one training loop. Stages, ablations and fine-tuning differ only in their config
+//! (objective, data, init), never in code.
+
+use crate::checkpoint::{self, Checkpoint, CheckpointData, RunState};
+use crate::config::TrainConfig;
+use crate::data::{check_fits, open_source, BatchSource};
+use crate::metrics::Metrics;
+use crate::optim::AdamW;
+use crate::{Result, TrainError};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use wog_model::{Policy, PolicyConfig};
+use wog_nn::{Kind, Tensor};
+
+/// What a finished (or deliberately stopped) run reports.
+#[derive(Debug, Clone)]
+pub struct RunSummary {
+    pub steps_done: u64,
+    pub checkpoint: PathBuf,
+    pub metrics: PathBuf,
+    /// Total loss of every step of this process, in order.
+    pub losses: Vec<f64>,
+}
+
+pub struct Trainer {
+    pub cfg: TrainConfig,
+    pub model_cfg: PolicyConfig,
+    pub policy: Policy,
+    optim: AdamW,
+    source: Box<dyn BatchSource>,
+    ema: Option<Vec<(String, Tensor)>>,
+    step: u64,
+    resumed_from: Option<u64>,
+}
+
+fn step_seed(seed: u64, step: u64) -> u64 {
+    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step.wrapping_mul(0xBF58_476D_1CE4_E5B9) ^ 0x94D0_49BB_1331_11EB
+}
+
+/// Loads `model.safetensors` of a checkpoint into the policy: every tensor whose name and shape match.
+/// The VLM, future encoder and head must all be present; the predictor is taken when it fits.
+pub fn load_weights(policy: &Policy, ckpt: &Checkpoint, strict: bool) -> Result<usize> {
+    let file = ckpt.model()?;
+    let names: std::collections::HashSet<String> = file.names().into_iter().collect();
+    let vars = policy.vs.variables();
+    let report = wog_nn::io::load_mapped(&policy.vs, std::slice::from_ref(&file), |n| {
+        let fits = names.contains(n) && file.shape(n).as_deref() == Some(&vars[n].size()[..]);
+        let required = strict || !n.starts_with("predictor.");
+        (fits || required).then(|| n.to_string())
+    })?;
+    Ok(report.loaded)
+}
+
+impl Trainer {
+    /// Everything that can be wrong with a run is found here, before the first step.
+    pub fn new(cfg: TrainConfig, resume: bool) -> Result<Self> {
+        let model_cfg = cfg.policy_config()?;
+        let device = wog_nn::parse_device(&cfg.run.device)?;
+        if cfg.run.threads > 0 {
+            wog_nn::set_num_threads(cfg.run.threads);
+        }
+        if cfg.batch.size == 0 || cfg.batch.accumulation == 0 {
+            return Err(TrainError::Config("batch.size and batch.accumulation must be ≥ 1".into()));
+        }
+        let init = match &cfg.run.init_from {
+            Some(p) => Some(Checkpoint::open(p).map_err(|e| {
+                TrainError::Config(format!("run.init_from: {e} (train the previous stage first, or fix the path)"))
+            })?),
+            None if cfg.run.require_init => {
+                return Err(TrainError::Config(
+                    "run.init_from is required by this preset (stage II starts from a stage-I checkpoint): set --set run.init_from=runs/<stage1>".into(),
+                ))
+            }
+            None => None,
+        };
+        let policy = Policy::new(&model_cfg, device, cfg.run.seed)?;
+        if let Some(ck) = &init {
+            let n = load_weights(&policy, ck, false)?;
+            tracing::info!("initialised {n} tensors from {}", ck.dir.display());
+        }
+        let trainable = policy.apply_objective(&cfg.objective);
+        let params: Vec<(String, Tensor)> =
+            wog_nn::io::named_variables(&policy.vs).into_iter().filter(|(_, t)| t.requires_grad()).collect();
+        tracing::info!("{} parameters, {trainable} trainable tensors", policy.num_params());
+        let optim = AdamW::new(&cfg.optim, params);
+        let mut source = open_source(&cfg.data, cfg.run.seed)?;
+        let probe = source.next_batch(1)?;
+        check_fits(&probe, &model_cfg)?;
+        if cfg.objective.needs_future() && probe.future_frames.is_none() {
+            return Err(TrainError::Config(
+                "this objective needs future frames or cached features, but the data provides neither".into(),
+            ));
+        }
+        source.seek(0)?;
+        let ema = cfg.ema.as_ref().map(|_| {
+            wog_nn::params::snapshot(&policy.vs).into_iter().filter(|(n, _)| n.starts_with("head.")).collect()
+        });
+        let mut t = Self { cfg, model_cfg, policy, optim, source, ema, step: 0, resumed_from: None };
+        if resume {
+            t.resume()?;
+        }
+        Ok(t)
+    }
+
+    fn ckpt_root(&self) -> PathBuf {
+        self.cfg.run.out_dir.join("checkpoints")
+    }
+
+    fn resume(&mut self) -> Result<()> {
+        let root = self.ckpt_root();
+        if !root.join("latest").exists() {
+            return Err(TrainError::Config(format!("--resume: no checkpoint under {}", root.display())));
+        }
+        let ck = Checkpoint::open(&root).map_err(|e| {
+            let prev = checkpoint::list(&root);
+            let hint =
+                prev.iter().rev().nth(1).map(|p| format!(" (an earlier one: {})", p.display())).unwrap_or_default();
+            TrainError::Checkpoint(format!("{e}{hint}"))
+        })?;
+        load_weights(&self.policy, &ck, true)?;
+        let opt = ck.optimizer()?;
+        self.optim
+            .load_state(ck.state.optimizer_step, |n| opt.get(n).ok())
+            .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", ck.dir.display())))?;
+        if let Some(ema) = &mut self.ema {
+            for (n, t) in ema.iter_mut() {
+                *t = opt.get(&format!("ema.{n}"))?.to_device(t.device());
+            }
+        }
+        self.source.seek(ck.state.data_position)?;
+        self.step = ck.state.step;
+        self.resumed_from = Some(ck.state.step);
+        tracing::info!("resumed at step {} from {}", self.step, ck.dir.display());
+        Ok(())
+    }
+
+    /// Runs to `run.steps` (or `run.stop_after` steps of this process), checkpointing as configured.
+    pub fn run(&mut self) -> Result<RunSummary> {
+        std::fs::create_dir_all(&self.cfg.run.out_dir)
+            .map_err(|e| TrainError::Io(format!("{}: {e}", self.cfg.run.out_dir.display())))?;
+        wog_nn::io::write_atomic(
+            &self.cfg.run.out_dir.join("config.resolved.toml"),
+            self.cfg.resolved_toml()?.as_bytes(),
+        )?;
+        let total = self.cfg.run.steps as u64;
+        let mut metrics = Metrics::open(&self.cfg.run.out_dir, total, self.step, self.resumed_from)?;
+        let names = self.source.dataset_names();
+        let mut losses = Vec::new();
+        let stop_at = self.cfg.run.stop_after.map(|n| (self.step + n as u64).min(total)).unwrap_or(total);
+        let mut last_ckpt = None;
+        let kind = wog_nn::parse_kind(&self.cfg.run.dtype)?;
+        while self.step < stop_at {
+            let t0 = Instant::now();
+            wog_nn::manual_seed(step_seed(self.cfg.run.seed, self.step));
+            let accum = self.cfg.batch.accumulation;
+            let (mut l_tot, mut l_flow, mut l_cond) = (0.0, 0.0, None::<f64>);
+            let (mut data_s, mut fwd_s, mut bwd_s) = (0.0, 0.0, 0.0);
+            let mut share = vec![0usize; names.len().max(1)];
+            for _ in 0..accum {
+                let td = Instant::now();
+                let hb = self.source.next_batch(self.cfg.batch.size)?;
+                for &d in &hb.dataset {
+                    if d < share.len() {
+                        share[d] += 1;
+                    }
+                }
+                let mut batch = hb.to_policy_batch(self.policy.device());
+                if kind != Kind::Float {
+                    batch.images = batch.images.to_kind(kind);
+                }
+                data_s += td.elapsed().as_secs_f64();
+                let tf = Instant::now();
+                let out = self.policy.loss(&batch, &self.cfg.objective)?;
+                fwd_s += tf.elapsed().as_secs_f64();
+                let tb = Instant::now();
+                (&out.total / accum as f64).backward();
+                bwd_s += tb.elapsed().as_secs_f64();
+                l_tot += f64::try_from(&out.total).unwrap_or(f64::NAN) / accum as f64;
+                l_flow += f64::try_from(&out.flow).unwrap_or(f64::NAN) / accum as f64;
+                if let Some(c) = &out.condition {
+                    *l_cond.get_or_insert(0.0) += f64::try_from(c).unwrap_or(f64::NAN) / accum as f64;
+                }
+            }
+            if !l_tot.is_finite() {
+                return Err(TrainError::Diverged(format!(
+                    "step {}: loss is {l_tot}; lower optim.lr or check the data",
+                    self.step
+                )));
+            }
+            let to = Instant::now();
+            let lr = self.cfg.optim.lr_at(self.step as usize, total as usize);
+            let gnorm = self.optim.step(lr);
+            self.optim.zero_grad();
+            self.update_ema();
+            let opt_s = to.elapsed().as_secs_f64();
+            self.step += 1;
+            losses.push(l_tot);
+            let dt = t0.elapsed().as_secs_f64();
+            let samples = (self.cfg.batch.size * accum) as f64;
+            if self.step % self.cfg.run.log_every.max(1) as u64 == 0 || self.step == stop_at {
+                let shares: serde_json::Map<String, serde_json::Value> =
+                    names.iter().zip(&share).map(|(n, &c)| (n.clone(), json!(c as f64 / samples))).collect();
+                metrics.log(&json!({
+                    "step": self.step, "loss": l_tot, "flow": l_flow, "condition": l_cond, "lr": lr,
+                    "grad_norm": gnorm, "samples_per_s": samples / dt, "step_s": dt,
+                    "data_s": data_s, "forward_s": fwd_s, "backward_s": bwd_s, "optim_s": opt_s, "dataset_share": shares,
+                }))?;
+            }
+            metrics.bar.set_position(self.step);
+            metrics.bar.set_message(format!("loss {l_tot:.4} lr {lr:.2e}"));
+            if self.cfg.run.eval_every > 0 && self.step % self.cfg.run.eval_every as u64 == 0 {
+                let ev = self.evaluate()?;
+                metrics.log(&json!({ "step": self.step, "eval": ev }))?;
+            }
+            if self.cfg.run.save_every > 0 && self.step % self.cfg.run.save_every as u64 == 0 {
+                last_ckpt = Some(self.save()?);
+            }
+        }
+        metrics.bar.finish_and_clear();
+        let ckpt = match last_ckpt {
+            Some(p) if self.step % self.cfg.run.save_every.max(1) as u64 == 0 => p,
+            _ => self.save()?,
+        };
+        Ok(RunSummary { steps_done: self.step, checkpoint: ckpt, metrics: metrics.path().to_path_buf(), losses })
+    }
+
+    fn update_ema(&mut self) {
+        let (Some(ema), Some(cfg)) = (&mut self.ema, &self.cfg.ema) else { return };
+        let vars = self.policy.vs.variables();
+        let _g = wog_nn::no_grad_guard();
+        for (n, e) in ema.iter_mut() {
+            let _ = e.g_mul_scalar_(cfg.decay).g_add_(&(&vars[n.as_str()] * (1.0 - cfg.decay)));
+        }
+    }
+
+    /// Held-out losses and the per-query cosine between predicted and target O^c.
+    pub fn evaluate(&mut self) -> Result<serde_json::Value> {
+        let Some(mut held) = self.source.held_out() else { return Ok(json!(null)) };
+        let _g = wog_nn::no_grad_guard();
+        wog_nn::manual_seed(step_seed(self.cfg.run.seed, u64::MAX));
+        let (mut flow, mut cos, mut n) = (0.0, None::<Tensor>, 0.0);
+        for _ in 0..self.cfg.run.eval_batches.max(1) {
+            let batch = held.next_batch(self.cfg.batch.size)?.to_policy_batch(self.policy.device());
+            let out = self.policy.loss(&batch, &wog_model::Objective::vanilla())?;
+            flow += f64::try_from(&out.flow).unwrap_or(f64::NAN);
+            if batch.future.is_some() {
+                let c = self.policy.condition_cosine(&batch)?;
+                cos = Some(match cos {
+                    Some(a) => a + c,
+                    None => c,
+                });
+            }
+            n += 1.0;
+        }
+        let per_query: Option<Vec<f64>> =
+            cos.map(|c| Vec::<f64>::try_from(&(c.to_kind(Kind::Double) / n)).unwrap_or_default());
+        let mean = per_query.as_ref().map(|v| v.iter().sum::<f64>() / v.len().max(1) as f64);
+        Ok(json!({ "flow_from_z": flow / n, "condition_cos_mean": mean, "condition_cos_per_query": per_query }))
+    }
+
+    /// Writes a checkpoint of the current state.
+    pub fn save(&self) -> Result<PathBuf> {
+        let resolved = self.cfg.resolved_toml()?;
+        let policy_toml = toml::to_string_pretty(&self.model_cfg).map_err(|e| TrainError::Config(e.to_string()))?;
+        let stats = self.source.norm_stats_json();
+        let data = CheckpointData {
+            model: wog_nn::io::named_variables(&self.policy.vs),
+            optimizer: self.optim.state_tensors(),
+            ema: self.ema.as_deref(),
+            resolved_config: &resolved,
+            policy_config: &policy_toml,
+            norm_stats: stats.as_deref(),
+            state: RunState {
+                step: self.step,
+                data_position: self.source.position(),
+                seed: self.cfg.run.seed,
+                optimizer_step: self.optim.step,
+            },
+        };
+        checkpoint::save(&self.ckpt_root(), &data, self.cfg.run.keep_last)
+    }
+}
+
+/// Loads a trained policy from a checkpoint (a step folder or a run folder) for inference.
+pub fn load_policy(path: &Path, device: wog_nn::Device) -> Result<(Policy, Checkpoint)> {
+    let ck = Checkpoint::open(path)?;
+    let text = ck
+        .read_text("policy.toml")?
+        .ok_or_else(|| TrainError::Checkpoint(format!("{}: policy.toml is missing", ck.dir.display())))?;
+    let cfg = PolicyConfig::from_toml(&text, &ck.dir.join("policy.toml").display().to_string())?;
+    let policy = Policy::new(&cfg, device, ck.state.seed)?;
+    load_weights(&policy, &ck, true)?;
+    Ok((policy, ck))
+}
