@@ -6,7 +6,10 @@ use std::path::PathBuf;
 
 mod act;
 mod bench;
+mod dataset;
+mod launch;
 mod params;
+mod serve;
 
 #[derive(Parser)]
 #[command(name = "wog", version, about = "World Guidance VLA policies: train, evaluate, serve")]
@@ -67,6 +70,76 @@ enum Cmd {
         #[arg(long, default_value = "cpu")]
         device: String,
     },
+    /// Serve a checkpoint over openpi's websocket + msgpack protocol (the unmodified openpi-client drives it).
+    Serve {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long, default_value_t = 8000)]
+        port: u16,
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        /// Require `Authorization: Api-Key KEY` on the websocket handshake.
+        #[arg(long)]
+        api_key: Option<String>,
+        /// Fuse up to N requests from different clients into one forward pass.
+        #[arg(long, default_value_t = 1)]
+        max_batch: usize,
+        /// Resize (with padding) images of another size instead of refusing them.
+        #[arg(long)]
+        resize: bool,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
+    /// Inspect or re-compute a LeRobot dataset.
+    Dataset {
+        #[command(subcommand)]
+        cmd: DatasetCmd,
+    },
+    /// The frozen-feature cache of a dataset.
+    Cache {
+        #[command(subcommand)]
+        cmd: CacheCmd,
+    },
+    /// Start N local ranks of `wog <args…>` (data-parallel over c10d): wog launch --nproc 2 -- train --config …
+    Launch {
+        #[arg(long)]
+        nproc: usize,
+        #[arg(last = true, required = true)]
+        args: Vec<String>,
+    },
+}
+
+#[derive(Subcommand)]
+enum DatasetCmd {
+    /// Episodes, frames, fps, features (dtype, shape, codec), tasks and per-feature stats.
+    Info {
+        path: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// (Re)compute meta/stats.json in a streaming pass.
+    Stats { path: PathBuf },
+}
+
+#[derive(Subcommand)]
+enum CacheCmd {
+    /// Run the model preset's frozen encoder once over every frame of the dataset.
+    Build {
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Model preset (configs/models/*.toml) whose frozen encoder to run.
+        #[arg(long)]
+        model: PathBuf,
+        /// The run's seed (random-initialised encoders are seeded as Policy::new seeds them).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value = "observation.image")]
+        image_key: String,
+        #[arg(long, default_value_t = 16)]
+        batch: usize,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
 }
 
 fn main() {
@@ -101,5 +174,21 @@ fn run(cli: Cli) -> Result<()> {
             bench::run(bench::BenchArgs { model: &model, batch, steps, torch, out: out.as_deref() })
         }
         Cmd::Act { checkpoint, image, prompt, resize, device } => act::run(&checkpoint, &image, &prompt, resize, &device),
+        Cmd::Serve { checkpoint, port, host, api_key, max_batch, resize, device } => {
+            serve::run(serve::ServeArgs { checkpoint, host, port, api_key, max_batch, resize, device })
+        }
+        Cmd::Dataset { cmd: DatasetCmd::Info { path, json } } => dataset::info(&path, json),
+        Cmd::Dataset { cmd: DatasetCmd::Stats { path } } => dataset::stats(&path),
+        Cmd::Cache { cmd: CacheCmd::Build { dataset, model, seed, image_key, batch, device } } => {
+            dataset::cache_build(dataset::CacheArgs {
+                dataset: &dataset,
+                model: &model,
+                seed,
+                image_key: &image_key,
+                batch,
+                device: &device,
+            })
+        }
+        Cmd::Launch { nproc, args } => launch::run(nproc, &args),
     }
 }

@@ -1,0 +1,202 @@
+//! End-to-end tests of the `wog` binary: train the tiny preset for 3 steps, serve it to the unmodified
+//! openpi-client, predict with `wog act`, and inspect a LeRobot fixture with `wog dataset info`.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::mpsc;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+const WOG: &str = env!("CARGO_BIN_EXE_wog");
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").canonicalize().expect("workspace root")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("wog-cli-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("temp dir");
+    d
+}
+
+fn wog(args: &[&str]) -> Output {
+    Command::new(WOG).args(args).current_dir(root()).output().expect("running the wog binary")
+}
+
+fn ok(out: Output, what: &str) -> String {
+    assert!(
+        out.status.success(),
+        "{what} failed ({}):\nstdout: {}\nstderr: {}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).expect("utf-8 stdout")
+}
+
+/// A 3-step run of the tiny stage-1 preset, trained once per test binary.
+fn checkpoint() -> &'static Path {
+    static CK: OnceLock<PathBuf> = OnceLock::new();
+    CK.get_or_init(|| {
+        let out = tmp("run");
+        let set_out = format!("run.out_dir={}", out.display());
+        let args = [
+            "train",
+            "--config",
+            "configs/train/stage1.toml",
+            "--set",
+            "run.steps=3",
+            "--set",
+            &set_out,
+            "--set",
+            "run.threads=1",
+        ];
+        ok(wog(&args), "wog train (tiny stage1, 3 steps)");
+        out
+    })
+}
+
+fn write_png(path: &Path, w: u32, h: u32) {
+    let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7) as u8, (y * 5) as u8, ((x + y) * 3) as u8]));
+    img.save(path).expect("writing the test PNG");
+}
+
+/// Kills the server when the test ends, even on a failed assertion.
+struct Server(Child);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[test]
+fn serve_drives_unmodified_openpi_client() {
+    let python =
+        std::env::var_os("WOG_SIM_PYTHON").map(PathBuf::from).unwrap_or_else(|| root().join(".venvs/sim/bin/python"));
+    assert!(
+        python.exists(),
+        "{} is missing: the simulator/client venv (openpi-client 0.1.2) is created by scripts/setup.sh — run it first \
+         (or point WOG_SIM_PYTHON at a python with openpi-client)",
+        python.display()
+    );
+    let ck = checkpoint();
+    let mut child = Command::new(WOG)
+        .args(["serve", "--checkpoint", ck.to_str().unwrap(), "--port", "0"])
+        .current_dir(root())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("starting wog serve");
+    let stderr = child.stderr.take().unwrap();
+    let server = Server(child);
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        // Forward the announce line, then keep draining so the server never blocks on a full pipe.
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if let Some(addr) = line.strip_prefix("serving wog-tiny on ws://") {
+                let _ = tx.send(addr.to_string());
+            }
+        }
+    });
+    let addr = rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("wog serve did not print `serving wog-tiny on ws://…` within 30 s");
+    let port = addr.rsplit(':').next().unwrap();
+    let script = root().join("crates/wog-cli/tests/openpi_client_drive.py");
+    let out =
+        Command::new(&python).arg(&script).args([port, "16", "2", "32"]).output().expect("running the openpi client");
+    drop(server);
+    let stdout = ok(out, "openpi client against wog serve");
+    assert!(stdout.contains("openpi-client OK"), "client output: {stdout}");
+}
+
+#[test]
+fn act_prints_a_chunk_for_a_png() {
+    let ck = checkpoint();
+    let dir = tmp("act");
+    let good = dir.join("good.png");
+    let odd = dir.join("odd.png");
+    write_png(&good, 32, 32);
+    write_png(&odd, 48, 40);
+    let ck = ck.to_str().unwrap();
+    let out = ok(wog(&["act", "--checkpoint", ck, "--image", good.to_str().unwrap(), "--prompt", "push"]), "wog act");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).expect("wog act prints JSON");
+    let rows = v["actions"].as_array().expect("actions is a list");
+    assert_eq!(rows.len(), 16, "horizon");
+    assert!(rows.iter().all(|r| r
+        .as_array()
+        .is_some_and(|r| r.len() == 2 && r.iter().all(|x| x.as_f64().is_some_and(f64::is_finite)))));
+    // The synthetic tiny run has no norm_stats.json, so the chunk stays normalised and says so.
+    assert_eq!(v["normalised"], serde_json::Value::Bool(true));
+
+    let bad = wog(&["act", "--checkpoint", ck, "--image", odd.to_str().unwrap(), "--prompt", "push"]);
+    assert!(!bad.status.success(), "a 48x40 image must be refused without --resize");
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("odd.png") && err.contains("--resize"), "error line: {err}");
+    let out = ok(
+        wog(&["act", "--checkpoint", ck, "--image", odd.to_str().unwrap(), "--prompt", "push", "--resize"]),
+        "wog act --resize",
+    );
+    let v: serde_json::Value = serde_json::from_str(out.trim()).expect("JSON");
+    assert_eq!(v["actions"].as_array().unwrap().len(), 16);
+}
+
+#[test]
+fn dataset_info_text_and_json() {
+    let ds = "fixtures/lerobot/v30_h264";
+    let text = ok(wog(&["dataset", "info", ds]), "wog dataset info");
+    for needle in
+        ["episodes  3", "frames    28", "fps       10", "observation.image", "codec=h264", "pick up the red block"]
+    {
+        assert!(text.contains(needle), "`{needle}` missing from:\n{text}");
+    }
+    let json = ok(wog(&["dataset", "info", ds, "--json"]), "wog dataset info --json");
+    let v: serde_json::Value = serde_json::from_str(&json).expect("--json prints JSON");
+    assert_eq!(v["episodes"], 3);
+    assert_eq!(v["codebase_version"], "v3.0");
+    let feats = v["features"].as_array().expect("features list");
+    assert!(feats.iter().any(|f| f["name"] == "observation.image" && f["codec"] == "h264"), "{json}");
+
+    let missing = wog(&["dataset", "info", "fixtures/lerobot/does-not-exist"]);
+    assert!(!missing.status.success());
+    let err = String::from_utf8_lossy(&missing.stderr);
+    assert!(err.contains("does-not-exist") && err.lines().count() == 1, "one error line naming the path: {err}");
+}
+
+fn copy_dir(src: &Path, dst: &Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for e in std::fs::read_dir(src).unwrap() {
+        let e = e.unwrap();
+        let to = dst.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &to);
+        } else {
+            std::fs::copy(e.path(), &to).unwrap();
+        }
+    }
+}
+
+#[test]
+fn cache_build_runs_the_model_encoder_once() {
+    let ds = tmp("cache").join("ds");
+    copy_dir(&root().join("fixtures/lerobot/v30_h264"), &ds);
+    let args =
+        ["cache", "build", "--dataset", ds.to_str().unwrap(), "--model", "configs/models/tiny.toml", "--seed", "0"];
+    let first = wog(&args);
+    let err1 = String::from_utf8_lossy(&first.stderr).to_string();
+    let dir = ok(first, "wog cache build");
+    let dir = PathBuf::from(dir.trim());
+    assert!(dir.starts_with(&ds) && dir.is_dir(), "cache folder {}", dir.display());
+    assert!(err1.contains("built"), "first build: {err1}");
+    let second = wog(&args);
+    let err2 = String::from_utf8_lossy(&second.stderr).to_string();
+    assert_eq!(PathBuf::from(ok(second, "wog cache build (again)").trim()), dir);
+    assert!(err2.contains("up to date"), "a valid cache must be reused: {err2}");
+    // Another seed means other (random-initialised) encoder weights: another cache key.
+    let other = ok(wog(&[&args[..6], &["--seed", "1"]].concat()), "wog cache build --seed 1");
+    assert_ne!(PathBuf::from(other.trim()), dir);
+}
