@@ -200,3 +200,47 @@ fn cache_build_runs_the_model_encoder_once() {
     let other = ok(wog(&[&args[..6], &["--seed", "1"]].concat()), "wog cache build --seed 1");
     assert_ne!(PathBuf::from(other.trim()), dir);
 }
+
+#[test]
+fn act_unnormalises_with_the_checkpoint_norm_stats() {
+    let src = checkpoint().join("checkpoints");
+    let step = std::fs::read_to_string(src.join("latest")).expect("latest").trim().to_string();
+    let ck = tmp("norm").join("ck");
+    copy_dir(&src.join(&step), &ck);
+    let dir = ck.parent().unwrap().to_path_buf();
+    let png = dir.join("x.png");
+    write_png(&png, 32, 32);
+    let act = |ck: &Path| {
+        let out = ok(
+            wog(&["act", "--checkpoint", ck.to_str().unwrap(), "--image", png.to_str().unwrap(), "--prompt", "push"]),
+            "wog act",
+        );
+        serde_json::from_str::<serde_json::Value>(out.trim()).expect("JSON")
+    };
+    let rows = |v: &serde_json::Value| -> Vec<Vec<f64>> {
+        v["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect())
+            .collect()
+    };
+    let plain = act(&ck);
+    assert_eq!(plain["normalised"], true);
+    let norm = serde_json::json!({
+        "dataset": "test_ds", "action_key": "action", "mode": "mean_std",
+        "stats": { "min": [0.0, 0.0], "max": [1.0, 1.0], "mean": [10.0, -5.0], "std": [2.0, 3.0], "count": [100, 100] }
+    });
+    std::fs::write(ck.join("norm_stats.json"), norm.to_string()).unwrap();
+    let un = act(&ck);
+    assert_eq!(un["normalised"], false);
+    // The process seeds its RNG identically, so the sampled chunk is the same before un-normalising.
+    for (a, b) in rows(&plain).iter().zip(rows(&un)) {
+        assert!((a[0] * 2.0 + 10.0 - b[0]).abs() < 1e-4 && (a[1] * 3.0 - 5.0 - b[1]).abs() < 1e-4, "{a:?} -> {b:?}");
+    }
+    std::fs::write(ck.join("norm_stats.json"), "{\"dataset\": 3}").unwrap();
+    let bad = wog(&["act", "--checkpoint", ck.to_str().unwrap(), "--image", png.to_str().unwrap(), "--prompt", "push"]);
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("norm_stats.json") && err.lines().count() == 1, "one error line naming the file: {err}");
+}
