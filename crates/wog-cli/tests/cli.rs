@@ -244,3 +244,14 @@ fn act_unnormalises_with_the_checkpoint_norm_stats() {
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("norm_stats.json") && err.lines().count() == 1, "one error line naming the file: {err}");
 }
+
+#[test]
+fn launch_runs_n_ranks_of_this_binary() {
+    let out = wog(&["launch", "--nproc", "2", "--", "params", "--model", "configs/models/tiny.toml"]);
+    let all = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "wog launch failed: {all}");
+    assert!(all.contains("[rank 0]") && all.contains("[rank 1]") && all.contains("trainable policy"), "{all}");
+    let bad = wog(&["launch", "--nproc", "2", "--", "dataset", "info", "fixtures/lerobot/does-not-exist"]);
+    assert!(!bad.status.success(), "a failing rank must fail the launch");
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("rank"), "the error names the rank");
+}
