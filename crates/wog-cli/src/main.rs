@@ -9,6 +9,7 @@ mod bench;
 mod dataset;
 mod launch;
 mod params;
+mod plot;
 mod serve;
 
 #[derive(Parser)]
@@ -33,6 +34,13 @@ enum Cmd {
         /// Print the resolved config and exit.
         #[arg(long)]
         print_config: bool,
+    },
+    /// Render a run's metrics.jsonl (losses, lr, grad norm, condition cosine) to a PNG.
+    Plot {
+        /// A run folder or its metrics.jsonl.
+        run: PathBuf,
+        #[arg(long, default_value = "curves.png")]
+        out: PathBuf,
     },
     /// Parameter counts of a model preset per module (analytic: paper-size presets are not allocated).
     Params {
@@ -170,10 +178,16 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Cmd::Params { model, json } => params::run(&model, json),
+        Cmd::Plot { run, out } => {
+            let metrics = if run.is_dir() { run.join("metrics.jsonl") } else { run };
+            plot::run(&metrics, &out)
+        }
         Cmd::Bench { model, batch, steps, torch, out } => {
             bench::run(bench::BenchArgs { model: &model, batch, steps, torch, out: out.as_deref() })
         }
-        Cmd::Act { checkpoint, image, prompt, resize, device } => act::run(&checkpoint, &image, &prompt, resize, &device),
+        Cmd::Act { checkpoint, image, prompt, resize, device } => {
+            act::run(&checkpoint, &image, &prompt, resize, &device)
+        }
         Cmd::Serve { checkpoint, port, host, api_key, max_batch, resize, device } => {
             serve::run(serve::ServeArgs { checkpoint, host, port, api_key, max_batch, resize, device })
         }

@@ -206,6 +206,33 @@ impl FrozenEncoders {
         Ok(Self { vs, encs, fingerprint })
     }
 
+    /// The frozen encoders exactly as [`crate::Policy::new`] builds them for `seed` (random weights
+    /// are seeded, so a feature cache built from these matches the policy's).
+    pub fn for_policy(cfg: &crate::PolicyConfig, device: Device, seed: u64) -> Result<Self> {
+        wog_nn::manual_seed(seed);
+        Self::new(&cfg.future, cfg.vlm.image_size, device)
+    }
+
+    /// (encoder name, weights fingerprint) when the branch has exactly one per-frame encoder: the key
+    /// of its feature cache.
+    pub fn cache_key(&self) -> Option<(String, String)> {
+        match self.encs.as_slice() {
+            [e] if matches!(e.enc, FrozenKind::PerFrame(_)) => Some((e.name.clone(), self.fingerprint.clone())),
+            _ => None,
+        }
+    }
+
+    /// Encodes frames for the cache: [n, 3, H, W] in [0, 1] -> [n, tokens, dim] (the single per-frame encoder).
+    pub fn encode_frames(&self, frames: &Tensor) -> Result<Tensor> {
+        let _g = wog_nn::no_grad_guard();
+        match self.encs.as_slice() {
+            [Frozen { enc: FrozenKind::PerFrame(e), image_size, .. }] => {
+                Ok(e.try_encode(&resize(&frames.to_kind(Kind::Float), *image_size))?)
+            }
+            _ => Err(PolicyError::Config("the feature cache needs exactly one per-frame frozen encoder".into())),
+        }
+    }
+
     /// Feature width of each encoder, in config order.
     pub fn dims(&self) -> Vec<i64> {
         self.encs.iter().map(|e| e.enc.as_encoder().dim()).collect()

@@ -50,8 +50,7 @@ pub struct Policy {
 impl Policy {
     /// Builds the policy; parameters are random (seeded) unless the config names weights.
     pub fn new(cfg: &PolicyConfig, device: Device, seed: u64) -> Result<Self> {
-        wog_nn::manual_seed(seed);
-        let frozen = FrozenEncoders::new(&cfg.future, cfg.vlm.image_size, device)?;
+        let frozen = FrozenEncoders::for_policy(cfg, device, seed)?;
         wog_nn::manual_seed(seed.wrapping_add(1));
         let vs = VarStore::new(device);
         let root = vs.root();

@@ -13,6 +13,8 @@ use wog_nn::{Device, Kind, Tensor};
 pub enum DataConfig {
     /// The built-in synthetic task (tests, benchmarks): a moving dot whose motion the future frames show.
     Synthetic(SyntheticConfig),
+    /// LeRobot v3.0/v2.1 datasets or a weighted mixture of them.
+    Lerobot(crate::lerobot::LerobotConfig),
 }
 
 /// One batch on the host, row-major.
@@ -34,6 +36,8 @@ pub struct HostBatch {
     pub has_actions: Vec<f32>,
     /// [b, F, H, W, 3]: future frames, when the source provides them.
     pub future_frames: Option<(usize, Vec<u8>)>,
+    /// (F, tokens, dim, [b, F, tokens, dim]): cached frozen features of the future frames, instead.
+    pub future_features: Option<(usize, usize, usize, Vec<f32>)>,
     /// Dataset index of every sample (for per-dataset loss shares).
     pub dataset: Vec<usize>,
 }
@@ -47,10 +51,16 @@ impl HostBatch {
                 / 255.0
         };
         let images = img(&self.images, b);
-        let future = self.future_frames.as_ref().map(|(f, data)| {
-            let f = *f as i64;
-            FutureInput::Frames(img(data, b * f).view([b, f, 3, h, w]))
-        });
+        let future = match (&self.future_features, &self.future_frames) {
+            (Some((f, t, d, data)), _) => Some(FutureInput::Features(vec![Tensor::from_slice(data)
+                .view([b, *f as i64, *t as i64, *d as i64])
+                .to_device(device)])),
+            (None, Some((f, data))) => {
+                let f = *f as i64;
+                Some(FutureInput::Frames(img(data, b * f).view([b, f, 3, h, w])))
+            }
+            (None, None) => None,
+        };
         PolicyBatch {
             images,
             instructions: self.instructions.clone(),
@@ -79,10 +89,16 @@ pub trait BatchSource: Send {
     }
 }
 
-/// Builds the source a config names.
-pub fn open_source(cfg: &DataConfig, seed: u64) -> Result<Box<dyn BatchSource>> {
+/// Builds the source a config names. `cache_key`: (encoder, fingerprint) of the model's frozen encoder.
+pub fn open_source(
+    cfg: &DataConfig,
+    seed: u64,
+    batch_size: usize,
+    cache_key: Option<(&str, &str)>,
+) -> Result<Box<dyn BatchSource>> {
     match cfg {
         DataConfig::Synthetic(c) => Ok(Box::new(SyntheticSource::new(c.clone(), seed, false))),
+        DataConfig::Lerobot(c) => Ok(Box::new(crate::lerobot::LerobotSource::open(c, seed, batch_size, cache_key)?)),
     }
 }
 

@@ -23,10 +23,10 @@ pub struct LerobotConfig {
     pub sample: SampleSpec,
     #[serde(default)]
     pub loader: LoaderConfig,
-    /// Frozen-feature cache folder for the future frames (built by `wog cache build`); must match the
-    /// model's frozen encoder (checked by its fingerprint) or the run stops before the first step.
+    /// Read the future frames' frozen features from the cache `wog cache build` wrote (keyed by the
+    /// model's frozen-encoder fingerprint); a missing or stale cache stops the run before the first step.
     #[serde(default)]
-    pub feature_cache: Option<PathBuf>,
+    pub feature_cache: bool,
 }
 
 /// The normalisation a checkpoint carries, so inference can un-normalise (`norm_stats.json`).
@@ -57,7 +57,8 @@ fn derr(e: wog_data::DataError) -> TrainError {
 }
 
 impl LerobotSource {
-    pub fn open(cfg: &LerobotConfig, seed: u64, batch_size: usize) -> Result<Self> {
+    /// `cache_key`: (encoder name, weights fingerprint) of the model's single frozen encoder.
+    pub fn open(cfg: &LerobotConfig, seed: u64, batch_size: usize, cache_key: Option<(&str, &str)>) -> Result<Self> {
         let mix = match (&cfg.dataset, &cfg.mixture) {
             (Some(d), None) => Mixture::new(
                 MixtureConfig {
@@ -65,8 +66,12 @@ impl LerobotSource {
                     description: String::new(),
                     mode: Default::default(),
                     sample: None,
-                    datasets: vec![toml::from_str(&format!("name = {:?}\npath = {:?}", dataset_name(d), d.display().to_string()))
-                        .map_err(|e| TrainError::Config(e.to_string()))?],
+                    datasets: vec![toml::from_str(&format!(
+                        "name = {:?}\npath = {:?}",
+                        dataset_name(d),
+                        d.display().to_string()
+                    ))
+                    .map_err(|e| TrainError::Config(e.to_string()))?],
                 },
                 None,
             )
@@ -79,8 +84,14 @@ impl LerobotSource {
         lc.batch_size = batch_size;
         lc.seed = seed;
         let mut loader = Loader::from_mixture(&mix, &root, &cfg.sample, lc.clone()).map_err(derr)?;
-        if let Some(dir) = &cfg.feature_cache {
-            loader = attach_cache(loader, dir, lc)?;
+        if cfg.feature_cache {
+            let (enc, hash) = cache_key.ok_or_else(|| {
+                TrainError::Config(
+                    "data.feature_cache needs a model whose future branch has exactly one per-frame frozen encoder"
+                        .into(),
+                )
+            })?;
+            loader = attach_cache(loader, enc, hash, lc)?;
         }
         Ok(Self { cfg: cfg.clone(), loader, batches: 0, batch_size })
     }
@@ -90,12 +101,18 @@ fn dataset_name(p: &std::path::Path) -> String {
     p.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "dataset".into())
 }
 
-/// Re-creates the loader with every source reading its future frames from the cache under `dir`.
-fn attach_cache(loader: Loader, dir: &std::path::Path, lc: LoaderConfig) -> Result<Loader> {
+/// Re-creates the loader with every source reading its future frames from its feature cache.
+fn attach_cache(loader: Loader, encoder: &str, hash: &str, lc: LoaderConfig) -> Result<Loader> {
     let probs = loader.probs().to_vec();
     let mut sources = Vec::new();
     for s in loader.sources() {
-        let cache = wog_data::FeatureCache::open_existing(dir, &s.dataset).map_err(derr)?;
+        let dir = wog_data::FeatureCache::default_dir(&s.dataset, encoder, hash);
+        let cache = wog_data::FeatureCache::open(&dir, &s.dataset, encoder, hash).map_err(|e| {
+            TrainError::Config(format!(
+                "{e} — build it first: wog cache build --dataset {} --model <this run's model preset>",
+                s.dataset.root().display()
+            ))
+        })?;
         sources.push(wog_data::Source {
             name: s.name.clone(),
             dataset: s.dataset.clone(),
@@ -113,7 +130,10 @@ fn attach_cache(loader: Loader, dir: &std::path::Path, lc: LoaderConfig) -> Resu
 impl BatchSource for LerobotSource {
     fn next_batch(&mut self, size: usize) -> Result<HostBatch> {
         if size != self.batch_size {
-            return Err(TrainError::Config(format!("lerobot source: batch size {size} != the loader's {}", self.batch_size)));
+            return Err(TrainError::Config(format!(
+                "lerobot source: batch size {size} != the loader's {}",
+                self.batch_size
+            )));
         }
         let b = self.loader.next_batch().map_err(derr)?;
         self.batches += 1;
@@ -165,11 +185,5 @@ impl BatchSource for LerobotSource {
             stats: s.stats.clone()?,
         };
         serde_json::to_string_pretty(&n).ok()
-    }
-}
-
-impl LerobotConfig {
-    pub fn describe(&self) -> String {
-        format!("{:?}", self.dataset.as_ref().or(self.mixture.as_ref()))
     }
 }

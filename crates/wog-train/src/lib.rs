@@ -3,6 +3,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod lerobot;
 pub mod metrics;
 pub mod optim;
 pub mod synthetic;

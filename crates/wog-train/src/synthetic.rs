@@ -50,7 +50,7 @@ fn four() -> usize {
     4
 }
 fn speed() -> f32 {
-    0.5
+    0.75
 }
 fn cue() -> f64 {
     1.0
@@ -85,12 +85,17 @@ impl SyntheticSource {
         let salt = if self.held_out { 0x9e37_79b9_7f4a_7c15 } else { 0 };
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed.wrapping_mul(1_000_003) ^ i ^ salt);
         let s = c.image_size as f32;
-        let margin = 3.0 + c.speed * (c.num_future * c.future_stride) as f32;
+        let travel = c.speed * (c.num_future * c.future_stride) as f32;
         let dir = rng.gen_range(0..4usize);
         let (dx, dy) = DIRS[dir];
-        // Start where the whole motion stays inside the image.
-        let x0 = rng.gen_range(margin..(s - margin).max(margin + 1.0));
-        let y0 = rng.gen_range(margin..(s - margin).max(margin + 1.0));
+        // Start where the whole motion stays inside the image (3 px border).
+        let start = |rng: &mut ChaCha8Rng, d: f32| {
+            let lo = 3.0 + if d < 0.0 { travel } else { 0.0 };
+            let hi = s - 3.0 - if d > 0.0 { travel } else { 0.0 };
+            rng.gen_range(lo..hi.max(lo + 1.0))
+        };
+        let x0 = start(&mut rng, dx);
+        let y0 = start(&mut rng, dy);
         let colour = if rng.gen_bool(c.cue_prob) { COLOURS[dir] } else { NEUTRAL };
         let has_actions = !rng.gen_bool(c.no_action_frac);
         let valid = if rng.gen_bool(c.episode_end_frac) { rng.gen_range(1..=c.horizon) } else { c.horizon };
@@ -116,13 +121,13 @@ impl SyntheticSource {
     }
 }
 
-/// Appends one S×S×3 frame with a 3×3 dot at (x, y) on a dark background.
+/// Appends one S×S×3 frame with a 5×5 dot at (x, y) on a dark background.
 fn draw_dot(buf: &mut Vec<u8>, s: usize, x: f32, y: f32, colour: [u8; 3]) {
     let start = buf.len();
     buf.resize(start + s * s * 3, 12);
     let (cx, cy) = (x.round() as i64, y.round() as i64);
-    for yy in cy - 1..=cy + 1 {
-        for xx in cx - 1..=cx + 1 {
+    for yy in cy - 2..=cy + 2 {
+        for xx in cx - 2..=cx + 2 {
             if (0..s as i64).contains(&xx) && (0..s as i64).contains(&yy) {
                 let o = start + (yy as usize * s + xx as usize) * 3;
                 buf[o..o + 3].copy_from_slice(&colour);
@@ -146,6 +151,7 @@ impl BatchSource for SyntheticSource {
             action_mask: Vec::with_capacity(size * c.horizon),
             has_actions: Vec::with_capacity(size),
             future_frames: Some((c.num_future, Vec::new())),
+            future_features: None,
             dataset: Vec::with_capacity(size),
         };
         for _ in 0..size {

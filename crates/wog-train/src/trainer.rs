@@ -84,10 +84,12 @@ impl Trainer {
             wog_nn::io::named_variables(&policy.vs).into_iter().filter(|(_, t)| t.requires_grad()).collect();
         tracing::info!("{} parameters, {trainable} trainable tensors", policy.num_params());
         let optim = AdamW::new(&cfg.optim, params);
-        let mut source = open_source(&cfg.data, cfg.run.seed)?;
-        let probe = source.next_batch(1)?;
+        let key = policy.frozen.cache_key();
+        let mut source =
+            open_source(&cfg.data, cfg.run.seed, cfg.batch.size, key.as_ref().map(|(a, b)| (a.as_str(), b.as_str())))?;
+        let probe = source.next_batch(cfg.batch.size)?;
         check_fits(&probe, &model_cfg)?;
-        if cfg.objective.needs_future() && probe.future_frames.is_none() {
+        if cfg.objective.needs_future() && probe.future_frames.is_none() && probe.future_features.is_none() {
             return Err(TrainError::Config(
                 "this objective needs future frames or cached features, but the data provides neither".into(),
             ));

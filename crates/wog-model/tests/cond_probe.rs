@@ -1,0 +1,62 @@
+//! The DiT head must use its condition tokens: with z = one-hot(direction), the flow loss of a
+//! 4-direction action chunk falls far below the loss of the unconditional marginal.
+use wog_model::config::{HeadConfig, TauSampling};
+use wog_model::head::DitHead;
+use wog_nn::{Device, Kind, Tensor, VarStore};
+
+#[test]
+fn the_head_follows_its_conditions() {
+    wog_nn::manual_seed(0);
+    let cfg = HeadConfig {
+        action_dim: 2,
+        horizon: 16,
+        hidden_size: 64,
+        depth: 2,
+        num_heads: 4,
+        mlp_ratio: 4.0,
+        sample_steps: 10,
+        tau_sampling: TauSampling::Uniform,
+    };
+    let vs = VarStore::new(Device::Cpu);
+    let head = DitHead::new(vs.root(), &cfg, 4, 32, 0);
+    let params = vs.trainable_variables();
+    let ocfg = (2e-3, 0.9, 0.99);
+    let mut m: Vec<Tensor> = params.iter().map(|p| p.zeros_like()).collect();
+    let mut v: Vec<Tensor> = params.iter().map(|p| p.zeros_like()).collect();
+    let dirs = Tensor::from_slice(&[0.8f32, 0.0, -0.8, 0.0, 0.0, 0.8, 0.0, -0.8]).view([4, 2]);
+    let mut last = vec![];
+    for step in 1..=400 {
+        let k = Tensor::randint(4, [64], (Kind::Int64, Device::Cpu));
+        let z = Tensor::eye(4, (Kind::Float, Device::Cpu)).index_select(0, &k);
+        let a = dirs.index_select(0, &k).unsqueeze(1).expand([64, 16, 2], false).contiguous();
+        let cond = head.embed_conditions(&z, None);
+        let loss = head.flow_loss(&a, &cond, &Tensor::ones([64, 16], (Kind::Float, Device::Cpu)));
+        for p in &params {
+            let mut g = p.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        }
+        loss.backward();
+        wog_nn::no_grad(|| {
+            for ((p, m), v) in params.iter().zip(m.iter_mut()).zip(v.iter_mut()) {
+                let g = p.grad();
+                if !g.defined() {
+                    continue;
+                }
+                *m = &*m * ocfg.1 + &g * (1.0 - ocfg.1);
+                *v = &*v * ocfg.2 + g.pow_tensor_scalar(2) * (1.0 - ocfg.2);
+                let mh = &*m / (1.0 - f64::powi(ocfg.1, step));
+                let vh = &*v / (1.0 - f64::powi(ocfg.2, step));
+                let mut p = p.shallow_clone();
+                let _ = p.g_sub_(&(mh / (vh.sqrt() + 1e-8) * ocfg.0));
+            }
+        });
+        if step > 380 {
+            last.push(f64::try_from(&loss).unwrap());
+        }
+    }
+    let l = last.iter().sum::<f64>() / last.len() as f64;
+    eprintln!("conditioned flow loss after 400 steps: {l:.4}");
+    assert!(l < 0.08, "the head ignores its condition: loss {l}");
+}
