@@ -17,7 +17,7 @@ mkdir -p "$out"
 
 echo "[main] building wog"
 cargo build -q -p wog-cli
-wog=target/debug/wog
+wog="${CARGO_TARGET_DIR:-target}/debug/wog"
 
 echo "[main] demonstrations: $tasks x $episodes (train layouts: MT1 seed 0)"
 rm -rf "$out/data/metaworld"
@@ -36,7 +36,8 @@ import sys, numpy as np
 from PIL import Image
 Image.fromarray(np.full((128, 128, 3), 90, np.uint8)).save(sys.argv[1])
 PY
-"$wog" act --checkpoint "$out/stage2" --image "$out/frame.png" --prompt "reach the red goal" --resize | head -c 300; echo
+"$wog" act --checkpoint "$out/stage2" --image "$out/frame.png" --prompt "reach the red goal" --resize > "$out/act.json"
+head -c 300 "$out/act.json"; echo " …"
 
 echo "[main] closed loop: wog serve + sim/metaworld/eval.py (held-out layouts: seed 1)"
 port=$(.venvs/sim/bin/python -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')

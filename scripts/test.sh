@@ -11,3 +11,8 @@ cargo test --workspace 2>&1
 # Both folders hold tests, so pytest's exit 5 ("no tests collected") is a failure here like any other non-zero exit.
 echo "[test] pytest sim/metaworld/tests python/wog_client/tests"
 PYTHONPATH=python MUJOCO_GL=egl .venvs/sim/bin/python -m pytest sim/metaworld/tests python/wog_client/tests -q
+# Issue 7's smoke test of the main job's plumbing (not its success rate): demos for 1 task x 2 episodes,
+# 30 steps of each stage on them, one closed-loop episode through `wog serve` and the openpi client.
+echo "[test] main-job smoke: scripts/main.sh at a tiny budget"
+WOG_NO_PROGRESS=1 WOG_MAIN_EPISODES=2 WOG_MAIN_STEPS=30 WOG_MAIN_EVAL_EPISODES=1 bash scripts/main.sh
+echo "1 passed, 0 failed: main-job smoke"

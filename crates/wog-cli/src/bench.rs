@@ -102,7 +102,11 @@ pub fn run(a: BenchArgs) -> Result<()> {
     println!("{md}");
     if let Some(out) = a.out {
         use std::io::Write;
-        let mut f = std::fs::OpenOptions::new().create(true).append(true).open(out).with_context(|| out.display().to_string())?;
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(out)
+            .with_context(|| out.display().to_string())?;
         f.write_all(md.as_bytes())?;
     }
     Ok(())
@@ -121,6 +125,10 @@ fn run_torch(model: &Path, batch: i64, steps: usize) -> Result<serde_json::Value
         anyhow::bail!("{} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr));
     }
     let text = String::from_utf8_lossy(&out.stdout);
-    let line = text.lines().rev().find(|l| l.trim_start().starts_with('{')).context("no JSON line from the PyTorch reference")?;
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.trim_start().starts_with('{'))
+        .context("no JSON line from the PyTorch reference")?;
     Ok(serde_json::from_str(line)?)
 }

@@ -35,7 +35,8 @@ pub fn run(model: &Path, json: bool) -> Result<()> {
         ])
         .collect();
     if json {
-        let m: serde_json::Map<String, serde_json::Value> = rows.iter().map(|(k, v)| (k.clone(), (*v).into())).collect();
+        let m: serde_json::Map<String, serde_json::Value> =
+            rows.iter().map(|(k, v)| (k.clone(), (*v).into())).collect();
         println!("{}", serde_json::Value::Object(m));
     } else {
         println!("| module ({}) | parameters | |\n|---|---:|---:|", cfg.name);

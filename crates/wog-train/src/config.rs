@@ -113,8 +113,14 @@ pub struct EmaConfig {
     pub decay: f64,
 }
 
+/// Merges `over` into `base` key by key. A table whose enum tag (`kind`, `source`) changes is replaced
+/// whole: the keys of the old variant do not belong to the new one.
 fn merge(base: &mut toml::Value, over: toml::Value) {
+    let tag_changed = |b: &toml::Table, o: &toml::Table| {
+        ["kind", "source"].iter().any(|k| matches!((b.get(*k), o.get(*k)), (Some(x), Some(y)) if x != y))
+    };
     match (base, over) {
+        (toml::Value::Table(b), toml::Value::Table(o)) if tag_changed(b, &o) => *b = o,
         (toml::Value::Table(b), toml::Value::Table(o)) => {
             for (k, v) in o {
                 match b.get_mut(&k) {

@@ -46,7 +46,6 @@ impl ActionNorm {
 }
 
 pub struct LerobotSource {
-    cfg: LerobotConfig,
     loader: Loader,
     batches: u64,
     batch_size: usize,
@@ -93,7 +92,7 @@ impl LerobotSource {
             })?;
             loader = attach_cache(loader, enc, hash, lc)?;
         }
-        Ok(Self { cfg: cfg.clone(), loader, batches: 0, batch_size })
+        Ok(Self { loader, batches: 0, batch_size })
     }
 }
 

@@ -65,4 +65,3 @@ fn stage2_without_a_stage1_checkpoint_fails_before_the_first_step() {
     let e = wog_train::TrainConfig::load(&repo().join("configs/train/no-such-preset.toml"), &[]).unwrap_err();
     assert!(e.to_string().contains("no-such-preset"), "{e}");
 }
-
