@@ -15,4 +15,3 @@ PYTHONPATH=python MUJOCO_GL=egl .venvs/sim/bin/python -m pytest sim/metaworld/te
 # 30 steps of each stage on them, one closed-loop episode through `wog serve` and the openpi client.
 echo "[test] main-job smoke: scripts/main.sh at a tiny budget"
 WOG_NO_PROGRESS=1 WOG_MAIN_EPISODES=2 WOG_MAIN_STEPS=30 WOG_MAIN_EVAL_EPISODES=1 bash scripts/main.sh
-echo "1 passed, 0 failed: main-job smoke"
