@@ -2,6 +2,7 @@
 //! 4-direction action chunk falls far below the loss of the unconditional marginal.
 use wog_model::config::{HeadConfig, TauSampling};
 use wog_model::head::DitHead;
+mod common;
 use wog_nn::{Device, Kind, Tensor, VarStore};
 
 #[test]
@@ -19,10 +20,7 @@ fn the_head_follows_its_conditions() {
     };
     let vs = VarStore::new(Device::Cpu);
     let head = DitHead::new(vs.root(), &cfg, 4, 32, 0);
-    let params = vs.trainable_variables();
-    let ocfg = (2e-3, 0.9, 0.99);
-    let mut m: Vec<Tensor> = params.iter().map(|p| p.zeros_like()).collect();
-    let mut v: Vec<Tensor> = params.iter().map(|p| p.zeros_like()).collect();
+    let mut opt = common::Adam::new(vs.trainable_variables(), 2e-3);
     let dirs = Tensor::from_slice(&[0.8f32, 0.0, -0.8, 0.0, 0.0, 0.8, 0.0, -0.8]).view([4, 2]);
     let mut last = vec![];
     for step in 1..=400 {
@@ -31,27 +29,9 @@ fn the_head_follows_its_conditions() {
         let a = dirs.index_select(0, &k).unsqueeze(1).expand([64, 16, 2], false).contiguous();
         let cond = head.embed_conditions(&z, None);
         let loss = head.flow_loss(&a, &cond, &Tensor::ones([64, 16], (Kind::Float, Device::Cpu)));
-        for p in &params {
-            let mut g = p.grad();
-            if g.defined() {
-                let _ = g.zero_();
-            }
-        }
+        opt.zero_grad();
         loss.backward();
-        wog_nn::no_grad(|| {
-            for ((p, m), v) in params.iter().zip(m.iter_mut()).zip(v.iter_mut()) {
-                let g = p.grad();
-                if !g.defined() {
-                    continue;
-                }
-                *m = &*m * ocfg.1 + &g * (1.0 - ocfg.1);
-                *v = &*v * ocfg.2 + g.pow_tensor_scalar(2) * (1.0 - ocfg.2);
-                let mh = &*m / (1.0 - f64::powi(ocfg.1, step));
-                let vh = &*v / (1.0 - f64::powi(ocfg.2, step));
-                let mut p = p.shallow_clone();
-                let _ = p.g_sub_(&(mh / (vh.sqrt() + 1e-8) * ocfg.0));
-            }
-        });
+        opt.step();
         if step > 380 {
             last.push(f64::try_from(&loss).unwrap());
         }

@@ -1,6 +1,7 @@
 //! The rectified-flow head alone, trained on a known 2-D mixture of Gaussians, samples it back.
 use wog_model::config::{HeadConfig, TauSampling};
 use wog_model::head::DitHead;
+mod common;
 use wog_nn::{Device, Kind, Tensor, VarStore};
 
 /// Two modes at (±2, 0), std 0.3, equal weights.
@@ -25,23 +26,15 @@ fn rectified_flow_learns_a_gaussian_mixture() {
     };
     let vs = VarStore::new(Device::Cpu);
     let head = DitHead::new(vs.root(), &cfg, 8, 32, 0);
-    let params: Vec<Tensor> = vs.trainable_variables();
-    let mut m: Vec<Tensor> = params.iter().map(|p| p.zeros_like()).collect();
-    let mut v: Vec<Tensor> = params.iter().map(|p| p.zeros_like()).collect();
+    let mut opt = common::Adam::new(vs.trainable_variables(), 2e-3);
     let z = Tensor::zeros([256, 8], (Kind::Float, Device::Cpu));
     let cond = |b: i64| head.embed_conditions(&z.narrow(0, 0, b), None);
-    let (lr, b1, b2) = (2e-3, 0.9, 0.99);
-    for step in 1..=1500 {
+    for _ in 0..1500 {
         let a = mixture(256).unsqueeze(1);
         let loss = head.flow_loss(&a, &cond(256), &Tensor::ones([256, 1], (Kind::Float, Device::Cpu)));
-        for p in &params {
-            let mut g = p.grad();
-            if g.defined() {
-                let _ = g.zero_();
-            }
-        }
+        opt.zero_grad();
         loss.backward();
-        tch_free_adam(&params, &mut m, &mut v, step, lr, b1, b2);
+        opt.step();
     }
     wog_nn::manual_seed(1);
     let s = wog_nn::no_grad(|| head.sample(&cond(256), 50)).squeeze_dim(1);
@@ -62,22 +55,4 @@ fn rectified_flow_learns_a_gaussian_mixture() {
     for (name, sd) in [("right x", std(&xr)), ("left x", std(&xl)), ("y", std(&y))] {
         assert!((0.15..0.5).contains(&sd), "{name} std {sd}, expected ≈ 0.3");
     }
-}
-
-/// A plain Adam step over raw tensors (this test exercises the head alone, not the trainer).
-fn tch_free_adam(params: &[Tensor], m: &mut [Tensor], v: &mut [Tensor], t: i64, lr: f64, b1: f64, b2: f64) {
-    wog_nn::no_grad(|| {
-        for ((p, m), v) in params.iter().zip(m.iter_mut()).zip(v.iter_mut()) {
-            let g = p.grad();
-            if !g.defined() {
-                continue;
-            }
-            *m = &*m * b1 + &g * (1.0 - b1);
-            *v = &*v * b2 + g.pow_tensor_scalar(2) * (1.0 - b2);
-            let mh = &*m / (1.0 - b1.powi(t as i32));
-            let vh = &*v / (1.0 - b2.powi(t as i32));
-            let mut p = p.shallow_clone();
-            let _ = p.g_sub_(&(mh / (vh.sqrt() + 1e-8) * lr));
-        }
-    });
 }
