@@ -220,14 +220,7 @@ impl Loader {
         }
         let total: f64 = probs.iter().sum();
         let probs: Vec<f64> = probs.iter().map(|p| p / total).collect();
-        let mut acc = 0.0;
-        let cumulative = probs
-            .iter()
-            .map(|p| {
-                acc += p;
-                acc
-            })
-            .collect();
+        let cumulative = crate::mixture::cumulative(&probs);
         let shared = Arc::new(Shared { sources, probs, cumulative, cfg });
         Ok(Self {
             shared,

@@ -83,6 +83,17 @@ fn yes() -> bool {
     true
 }
 
+/// Running sums of `probs` (the table both samplers search with `partition_point`).
+pub(crate) fn cumulative(probs: &[f64]) -> Vec<f64> {
+    probs
+        .iter()
+        .scan(0.0, |acc, p| {
+            *acc += p;
+            Some(*acc)
+        })
+        .collect()
+}
+
 /// One `[[datasets]]` entry.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -175,14 +186,7 @@ impl Mixture {
             return Err(input_err("mixture weights sum to 0"));
         }
         let probs: Vec<f64> = w.iter().map(|x| x / total).collect();
-        let mut acc = 0.0;
-        let cumulative = probs
-            .iter()
-            .map(|p| {
-                acc += p;
-                acc
-            })
-            .collect();
+        let cumulative = cumulative(&probs);
         Ok(Self { config, probs, cumulative })
     }
 
