@@ -81,7 +81,8 @@ pub fn run(a: BenchArgs) -> Result<()> {
         wog_nn::get_num_threads()
     );
     let (tb, ib) = match &bf16 {
-        Ok((t, i)) => (format!("{t:.1}"), format!("{i:.1}")),
+        // `Policy::act` takes uint8 frames and computes in the weights' dtype (f32): no bf16 inference path yet.
+        Ok((t, _)) => (format!("{t:.1}"), "n/a (act runs f32)".to_string()),
         Err(e) => (format!("n/a ({e})"), "n/a".into()),
     };
     md += &format!("| wog (tch) | {train32:.1} | {tb} | {inf32:.1} | {ib} |\n");
@@ -96,7 +97,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             train32 / g("train_step_ms", "f32"),
             bf16.as_ref().map(|(t, _)| format!("{:.2}", t / g("train_step_ms", "bf16"))).unwrap_or("n/a".into()),
             inf32 / g("infer_ms", "f32"),
-            bf16.as_ref().map(|(_, i)| format!("{:.2}", i / g("infer_ms", "bf16"))).unwrap_or("n/a".into()),
+            "n/a",
         );
     }
     println!("{md}");
