@@ -152,7 +152,7 @@ pub fn load_encoder_weights(vs: &VarStore, var_prefix: &str, spec: &EncoderSpec)
         .into_iter()
         .find(|p| files.iter().any(|f| f.names().iter().any(|n| n.starts_with(p) && n.ends_with("cls_token"))))
         .unwrap_or("");
-    wog_nn::io::load_mapped(vs, &files, |n| n.strip_prefix(var_prefix).map(|rest| format!("{file_prefix}{rest}")))?;
+    wog_vision::checkpoint::load(vs, var_prefix, &files, file_prefix)?;
     Ok(())
 }
 

@@ -128,7 +128,7 @@ pub fn load_mapped(
                 expected: var.size(),
             });
         }
-        crate::no_grad(|| var.copy_(&src.to_kind(var.kind())));
+        crate::no_grad(|| var.copy_(&src.to_kind(var.kind()).to_device(var.device())));
         used.insert(key);
         report.loaded += 1;
     }

@@ -167,45 +167,13 @@ pub struct LoadReport {
 /// `var_prefix = "vision."`, `file_prefix = ""`. Values are converted to the variable's dtype.
 /// A missing tensor or a wrong shape is one error naming the file and the tensor.
 pub fn load(vs: &VarStore, var_prefix: &str, files: &[SafetensorsFile], file_prefix: &str) -> Result<LoadReport> {
-    let mut index: HashMap<String, usize> = HashMap::new();
-    for (i, f) in files.iter().enumerate() {
-        for n in f.names() {
-            index.insert(n, i);
-        }
+    let r =
+        wog_nn::io::load_mapped(vs, files, |n| n.strip_prefix(var_prefix).map(|rest| format!("{file_prefix}{rest}")))?;
+    let unused: Vec<String> = r.unused.into_iter().filter(|k| k.starts_with(file_prefix)).collect();
+    if let (Some(first_unused), Some(f)) = (unused.first(), files.first()) {
+        tracing::debug!(file = %f.path.display(), count = unused.len(), first = %first_unused, "tensors not used by this model");
     }
-    let first = files.first().map(|f| f.path.display().to_string()).unwrap_or_else(|| "<no file>".into());
-    let mut vars: Vec<_> = vs.variables().into_iter().filter(|(n, _)| n.starts_with(var_prefix)).collect();
-    vars.sort_by(|a, b| a.0.cmp(&b.0));
-    let mut used = std::collections::HashSet::new();
-    let mut report = LoadReport::default();
-    for (name, mut var) in vars {
-        let key = format!("{file_prefix}{}", &name[var_prefix.len()..]);
-        let Some(&fi) = index.get(&key) else {
-            return Err(NnError::MissingTensor { file: first.clone(), name: key }.into());
-        };
-        let file = &files[fi];
-        let src = file.get(&key)?;
-        if src.size() != var.size() {
-            return Err(NnError::ShapeMismatch {
-                file: file.path.display().to_string(),
-                name: key,
-                got: src.size(),
-                expected: var.size(),
-            }
-            .into());
-        }
-        wog_nn::no_grad(|| var.copy_(&src.to_kind(var.kind()).to_device(var.device())));
-        used.insert(key);
-        report.loaded += 1;
-    }
-    let mut unused: Vec<String> =
-        index.into_keys().filter(|k| k.starts_with(file_prefix) && !used.contains(k)).collect();
-    unused.sort();
-    if !unused.is_empty() {
-        tracing::debug!(file = %first, count = unused.len(), first = %unused[0], "tensors not used by this model");
-    }
-    report.unused = unused;
-    Ok(report)
+    Ok(LoadReport { loaded: r.loaded, unused })
 }
 
 /// Builds a model in a fresh [`VarStore`] on `device` with `build(root)`, then loads `files`.
