@@ -146,12 +146,20 @@ fn bounds(s: &FeatureStats, mode: NormMode) -> Result<(Vec<f64>, Vec<f64>)> {
     })
 }
 
-/// Normalise rows of `s.dim()` values in place. `mask[d] == false` leaves dimension d unchanged
-/// (e.g. a binary gripper); dimensions whose range (or std) is zero are passed through.
-pub fn normalise(s: &FeatureStats, mode: NormMode, mask: Option<&[bool]>, x: &mut [f32]) -> Result<()> {
+/// Applies `f(value, a_j, b_j)` to every value of every row of `s.dim()` values, except masked
+/// dimensions (`mask[d] == false`), the identity mode, and dimensions whose range (or std) is zero.
+/// (a, b) are (low, high) bounds, or (mean, std) for [`NormMode::MeanStd`].
+fn map_rows(
+    what: &str,
+    s: &FeatureStats,
+    mode: NormMode,
+    mask: Option<&[bool]>,
+    x: &mut [f32],
+    f: impl Fn(f64, f64, f64) -> f64,
+) -> Result<()> {
     let d = s.dim();
     if d == 0 || x.len() % d != 0 {
-        return Err(input_err(format!("normalise: {} values are not rows of the statistics' {d} dims", x.len())));
+        return Err(input_err(format!("{what}: {} values are not rows of the statistics' {d} dims", x.len())));
     }
     let (a, b) = bounds(s, mode)?;
     for row in x.chunks_mut(d) {
@@ -159,52 +167,30 @@ pub fn normalise(s: &FeatureStats, mode: NormMode, mask: Option<&[bool]>, x: &mu
             if mask.is_some_and(|m| !m.get(j).copied().unwrap_or(true)) || mode == NormMode::Identity {
                 continue;
             }
-            match mode {
-                NormMode::MeanStd => {
-                    if b[j] > 1e-8 {
-                        *v = ((*v as f64 - a[j]) / b[j]) as f32;
-                    }
-                }
-                _ => {
-                    let r = b[j] - a[j];
-                    if r > 1e-8 {
-                        *v = (2.0 * (*v as f64 - a[j]) / r - 1.0).clamp(-1.0, 1.0) as f32;
-                    }
-                }
+            let spread = if mode == NormMode::MeanStd { b[j] } else { b[j] - a[j] };
+            if spread > 1e-8 {
+                *v = f(*v as f64, a[j], b[j]) as f32;
             }
         }
     }
     Ok(())
 }
 
+/// Normalise rows of `s.dim()` values in place. `mask[d] == false` leaves dimension d unchanged
+/// (e.g. a binary gripper); dimensions whose range (or std) is zero are passed through.
+pub fn normalise(s: &FeatureStats, mode: NormMode, mask: Option<&[bool]>, x: &mut [f32]) -> Result<()> {
+    map_rows("normalise", s, mode, mask, x, |v, a, b| match mode {
+        NormMode::MeanStd => (v - a) / b,
+        _ => (2.0 * (v - a) / (b - a) - 1.0).clamp(-1.0, 1.0),
+    })
+}
+
 /// Inverse of [`normalise`] (clipping is not undone).
 pub fn unnormalise(s: &FeatureStats, mode: NormMode, mask: Option<&[bool]>, x: &mut [f32]) -> Result<()> {
-    let d = s.dim();
-    if d == 0 || x.len() % d != 0 {
-        return Err(input_err(format!("unnormalise: {} values are not rows of the statistics' {d} dims", x.len())));
-    }
-    let (a, b) = bounds(s, mode)?;
-    for row in x.chunks_mut(d) {
-        for (j, v) in row.iter_mut().enumerate() {
-            if mask.is_some_and(|m| !m.get(j).copied().unwrap_or(true)) || mode == NormMode::Identity {
-                continue;
-            }
-            match mode {
-                NormMode::MeanStd => {
-                    if b[j] > 1e-8 {
-                        *v = (*v as f64 * b[j] + a[j]) as f32;
-                    }
-                }
-                _ => {
-                    let r = b[j] - a[j];
-                    if r > 1e-8 {
-                        *v = ((*v as f64 + 1.0) / 2.0 * r + a[j]) as f32;
-                    }
-                }
-            }
-        }
-    }
-    Ok(())
+    map_rows("unnormalise", s, mode, mask, x, |v, a, b| match mode {
+        NormMode::MeanStd => v * b + a,
+        _ => (v + 1.0) / 2.0 * (b - a) + a,
+    })
 }
 
 /// Streaming statistics: pass 1 (`push`) gives count/min/max/mean/std (Welford); pass 2 (`push_quantile`)
