@@ -191,11 +191,22 @@ impl DitHead {
         }
     }
 
-    /// Euler sampler from noise (τ = 0) to actions (τ = 1). cond [b, m, hidden] -> [b, horizon, action_dim]
+    /// Euler sampler from noise (τ = 0) to actions (τ = 1), the initial noise drawn from libtorch's global RNG.
+    /// cond [b, m, hidden] -> [b, horizon, action_dim]. For answers that do not depend on the rest of the batch,
+    /// use [`DitHead::sample_from`] with per-row noise.
     pub fn sample(&self, cond: &Tensor, steps: usize) -> Tensor {
         let b = cond.size()[0];
+        let noise = Tensor::randn([b, self.cfg.horizon, self.cfg.action_dim], (Kind::Float, cond.device()));
+        self.sample_from(cond, &noise, steps)
+    }
+
+    /// Euler sampler from the given initial noise (τ = 0) to actions (τ = 1); deterministic: row i of the result
+    /// depends only on row i of `cond` and of `noise`. cond [b, m, hidden], noise [b, horizon, action_dim] (any
+    /// float kind, moved to cond's device) -> [b, horizon, action_dim] f32.
+    pub fn sample_from(&self, cond: &Tensor, noise: &Tensor, steps: usize) -> Tensor {
+        let b = cond.size()[0];
         let steps = steps.max(1);
-        let mut x = Tensor::randn([b, self.cfg.horizon, self.cfg.action_dim], (Kind::Float, cond.device()));
+        let mut x = noise.to_device(cond.device()).to_kind(Kind::Float);
         let dt = 1.0 / steps as f64;
         for i in 0..steps {
             let tau = Tensor::full([b], i as f64 * dt, (Kind::Float, cond.device()));

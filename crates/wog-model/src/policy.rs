@@ -213,13 +213,61 @@ impl Policy {
         Ok(self.act_batch(image, &[instruction.to_string()])?.squeeze_dim(0))
     }
 
-    /// Batched [`Policy::act`]: images [b, H, W, 3] uint8 -> [b, horizon, action_dim].
+    /// Batched [`Policy::act`]: images [b, H, W, 3] uint8 -> [b, horizon, action_dim]. The initial noise comes
+    /// from libtorch's process-wide RNG, so a row's answer depends on what ran before it; for answers independent
+    /// of the batch and the thread use [`Policy::act_batch_seeded`].
     pub fn act_batch(&self, images: &Tensor, instructions: &[String]) -> Result<Tensor> {
         let _guard = wog_nn::no_grad_guard();
+        let cond = self.act_conditions(images, instructions)?;
+        Ok(self.head.sample(&cond, self.cfg.head.sample_steps))
+    }
+
+    /// [`Policy::act`] with the initial noise drawn from `seed` (see [`Policy::action_noise`]): the same image,
+    /// instruction and seed give the same chunk. uint8 [H, W, 3] -> [horizon, action_dim].
+    pub fn act_seeded(&self, image: &Tensor, instruction: &str, seed: u64) -> Result<Tensor> {
+        Ok(self.act_batch_seeded(image, &[instruction.to_string()], &[seed])?.squeeze_dim(0))
+    }
+
+    /// Batched acting where row i's initial noise is drawn from `seeds[i]` alone (a Rust ChaCha8 stream, not
+    /// libtorch's RNG), so each row's answer does not depend on the other rows, the batch size or the thread
+    /// (up to float reassociation in batched kernels). images [b, H, W, 3] uint8, `b` instructions and seeds
+    /// -> [b, horizon, action_dim] normalised.
+    pub fn act_batch_seeded(&self, images: &Tensor, instructions: &[String], seeds: &[u64]) -> Result<Tensor> {
+        let _guard = wog_nn::no_grad_guard();
+        let cond = self.act_conditions(images, instructions)?;
+        let b = cond.size()[0];
+        if seeds.len() as i64 != b {
+            return Err(PolicyError::Input(format!("seeds: got {}, expected one per image ({b})", seeds.len())));
+        }
+        let noise = Tensor::stack(&seeds.iter().map(|&s| self.action_noise(s)).collect::<Vec<_>>(), 0);
+        Ok(self.head.sample_from(&cond, &noise, self.cfg.head.sample_steps))
+    }
+
+    /// The initial noise of a seeded chunk: [horizon, action_dim] f32 standard normals (Box–Muller over a
+    /// ChaCha8 stream seeded with `seed`), on the CPU. Documented so other implementations can reproduce it.
+    pub fn action_noise(&self, seed: u64) -> Tensor {
+        use rand_chacha::rand_core::{RngCore, SeedableRng};
+        let (h, d) = (self.cfg.head.horizon, self.cfg.head.action_dim);
+        let n = (h * d).max(0) as usize;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut unit = || (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
+        let mut v = Vec::with_capacity(n + 1);
+        while v.len() < n {
+            let (u1, u2) = (1.0 - unit(), unit());
+            let r = (-2.0 * u1.ln()).sqrt();
+            let a = std::f64::consts::TAU * u2;
+            v.push((r * a.cos()) as f32);
+            v.push((r * a.sin()) as f32);
+        }
+        v.truncate(n);
+        Tensor::from_slice(&v).view([h, d])
+    }
+
+    /// The DiT's conditions for acting: images [b, H, W, 3] uint8 + b instructions -> [b, 1, hidden].
+    fn act_conditions(&self, images: &Tensor, instructions: &[String]) -> Result<Tensor> {
         let images = self.prepare_images(images)?;
         let out = self.vlm.forward(&images, instructions, self.cfg.predictor.last_k)?;
-        let cond = self.head.embed_conditions(&out.z, None);
-        Ok(self.head.sample(&cond, self.cfg.head.sample_steps))
+        Ok(self.head.embed_conditions(&out.z, None))
     }
 
     /// Parameter count of the trainable store (allocated).

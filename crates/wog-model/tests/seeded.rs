@@ -1,0 +1,105 @@
+//! Seeded acting: a row's chunk depends only on its own image, instruction and seed — not on what it is batched
+//! with, the batch order or libtorch's global RNG — so a server may fuse requests without changing any answer.
+use std::path::Path;
+use wog_model::config::PolicyConfig;
+use wog_model::Policy;
+use wog_nn::{Device, Kind, Tensor};
+
+/// Batched kernels may reassociate float sums (different GEMM blocking for b = 1 and b = 4, masked padding of
+/// shorter prompts), so rows agree to this absolute tolerance on actions of magnitude ~1, not bit for bit.
+const TOL: f64 = 1e-4;
+
+fn tiny() -> PolicyConfig {
+    PolicyConfig::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/models/tiny.toml")).unwrap()
+}
+
+/// The tiny policy with its head's zero-initialised (adaLN-Zero, final layer) weights perturbed, so the chunk
+/// depends on the image and the prompt, not only on the noise.
+fn policy() -> Policy {
+    let p = Policy::new(&tiny(), Device::Cpu, 3).unwrap();
+    wog_nn::manual_seed(7);
+    wog_nn::no_grad(|| {
+        for (name, mut t) in wog_nn::io::named_variables(&p.vs) {
+            if name.starts_with("head.") {
+                let _ = t.g_add_(&(t.randn_like() * 0.05));
+            }
+        }
+    });
+    p
+}
+
+fn images(n: i64) -> Tensor {
+    wog_nn::manual_seed(11);
+    Tensor::randint(256, [n, 32, 32, 3], (Kind::Uint8, Device::Cpu))
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+    f64::try_from((a - b).abs().max()).unwrap()
+}
+
+#[test]
+fn batching_does_not_change_any_rows_answer() {
+    let p = policy();
+    let imgs = images(4);
+    // Prompts of different lengths, so the batched VLM pass left-pads some of them.
+    let prompts: Vec<String> =
+        ["push", "open the top drawer of the cabinet", "pick up the red block and put it in the bowl", "reach"]
+            .map(String::from)
+            .to_vec();
+    let seeds = [11u64, 22, 33, 44];
+    let single: Vec<Tensor> = (0..4)
+        .map(|i| {
+            wog_nn::manual_seed(1000 + i as u64); // the global RNG must not matter
+            p.act_seeded(&imgs.get(i), &prompts[i as usize], seeds[i as usize]).unwrap()
+        })
+        .collect();
+    assert_eq!(single[0].size(), vec![16, 2]);
+    let batched = p.act_batch_seeded(&imgs, &prompts, &seeds).unwrap();
+    assert_eq!(batched.size(), vec![4, 16, 2]);
+    for (i, s) in single.iter().enumerate() {
+        let d = max_diff(&batched.get(i as i64), s);
+        assert!(d <= TOL, "row {i}: batched vs alone differ by {d:e} (> {TOL:e})");
+    }
+    // Another composition and order: rows 2 and 0 with row 1's image under a new seed in between.
+    let idx = Tensor::from_slice(&[2i64, 1, 0]);
+    let mixed = p
+        .act_batch_seeded(
+            &imgs.index_select(0, &idx),
+            &[prompts[2].clone(), prompts[1].clone(), prompts[0].clone()],
+            &[33, 999, 11],
+        )
+        .unwrap();
+    assert!(max_diff(&mixed.get(0), &single[2]) <= TOL, "row 2 changed when batched with others");
+    assert!(max_diff(&mixed.get(2), &single[0]) <= TOL, "row 0 changed when batched with others");
+    // The comparison is not vacuous: another seed, image or prompt gives another chunk.
+    assert!(max_diff(&mixed.get(1), &single[1]) > 1e-2, "a different seed gave the same chunk");
+    let other_img = p.act_seeded(&imgs.get(1), &prompts[0], 11).unwrap();
+    assert!(max_diff(&other_img, &single[0]) > 1e-3, "a different image gave the same chunk");
+    let other_prompt = p.act_seeded(&imgs.get(0), &prompts[1], 11).unwrap();
+    assert!(max_diff(&other_prompt, &single[0]) > 1e-3, "a different prompt gave the same chunk");
+}
+
+#[test]
+fn action_noise_is_a_fixed_standard_normal_stream() {
+    let p = policy();
+    let a = p.action_noise(5);
+    assert_eq!(a.size(), vec![16, 2]);
+    assert_eq!(a.kind(), Kind::Float);
+    wog_nn::manual_seed(123);
+    assert_eq!(max_diff(&a, &p.action_noise(5)), 0.0, "same seed, same noise, whatever the global RNG");
+    assert!(max_diff(&a, &p.action_noise(6)) > 0.1);
+    // 4096 chunks' worth of draws: mean ~0, std ~1 (5 standard errors of slack).
+    let big = Tensor::cat(&(0..128u64).map(|s| p.action_noise(s).flatten(0, -1)).collect::<Vec<_>>(), 0);
+    let n = big.size()[0] as f64;
+    let mean = f64::try_from(big.mean(Kind::Float)).unwrap();
+    let std = f64::try_from(big.std(true)).unwrap();
+    assert!(mean.abs() < 5.0 / n.sqrt(), "mean {mean}");
+    assert!((std - 1.0).abs() < 5.0 / (2.0 * n).sqrt(), "std {std}");
+}
+
+#[test]
+fn seed_count_must_match_the_batch() {
+    let p = policy();
+    let e = p.act_batch_seeded(&images(2), &["a".into(), "b".into()], &[1]).unwrap_err().to_string();
+    assert!(e.contains("seeds: got 1, expected one per image (2)"), "{e}");
+}
