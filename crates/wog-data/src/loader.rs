@@ -32,6 +32,9 @@ pub struct Source {
     pub stats: Option<FeatureStats>,
     /// Future-frame features from a frozen encoder (then future frames are not decoded).
     pub cache: Option<Arc<FeatureCache>>,
+    /// Also serve the current frame's cached features (`Batch::image_features`) instead of decoding it:
+    /// for a VLM whose frozen vision tower is the cached encoder. Needs `cache`.
+    pub cache_current: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -84,6 +87,9 @@ pub struct Batch {
     pub future_features: Vec<f32>,
     /// (tokens, feat_dim) of `future_features`
     pub feature_shape: (usize, usize),
+    /// [B, tokens, feat_dim] f32: cached features of the current frame (empty unless every source has
+    /// `cache_current`; `images` is then empty and height/width are 0)
+    pub image_features: Vec<f32>,
     /// [B, F]
     pub future_clamped: Vec<bool>,
     /// [B] index of the source dataset
@@ -119,6 +125,7 @@ impl Shared {
             let t = g - ds.episode(ep).from;
             let mut spec = src.spec.clone();
             spec.decode_future = src.cache.is_none();
+            spec.decode_current = !(src.cache_current && src.cache.is_some());
             let mut s = build_sample(ds, &src.name, ep, t, &spec, src.stats.as_ref(), &src.transform, src.has_actions)?;
             if self.cfg.augment.enabled {
                 let d = self.cfg.augment.draw(&mut rng);
@@ -142,6 +149,7 @@ impl Shared {
                 has_actions: Vec::new(),
                 future: Vec::new(),
                 future_features: Vec::new(),
+                image_features: Vec::new(),
                 feature_shape: src.cache.as_ref().map_or((0, 0), |c| (c.meta.tokens, c.meta.dim)),
                 future_clamped: Vec::new(),
                 dataset_ids: Vec::new(),
@@ -170,6 +178,9 @@ impl Shared {
                         return Err(input_err(format!("{}: cached features differ in shape across sources", src.name)));
                     }
                     let from = ds.episode(ep).from;
+                    if !spec.decode_current {
+                        c.extend_frame(from + t, &mut o.image_features);
+                    }
                     for &i in &s.future_frame_idx {
                         c.extend_frame(from + i, &mut o.future_features);
                     }
@@ -268,6 +279,7 @@ impl Loader {
                 transform: d.action_transform.clone(),
                 stats,
                 cache: None,
+                cache_current: false,
             });
         }
         let probs = match mix.config.mode {

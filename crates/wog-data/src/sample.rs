@@ -30,6 +30,9 @@ pub struct SampleSpec {
     pub norm: NormMode,
     /// Decode the future frames (false when a feature cache supplies them).
     pub decode_future: bool,
+    /// Decode the current frame (false when a feature cache supplies the VLM's features of it: the
+    /// sample's `image` is then 0x0).
+    pub decode_current: bool,
 }
 
 impl Default for SampleSpec {
@@ -43,6 +46,7 @@ impl Default for SampleSpec {
             image_size: None,
             norm: NormMode::BoundsQ99,
             decode_future: true,
+            decode_current: true,
         }
     }
 }
@@ -53,7 +57,7 @@ pub struct Sample {
     pub dataset: String,
     pub episode: usize,
     pub t: usize,
-    /// Current frame [H, W, 3] u8.
+    /// Current frame [H, W, 3] u8 (0x0 when `decode_current` is off).
     pub image: Image,
     pub instruction: String,
     /// [horizon, action_dim], normalised (zeros when `has_actions` is false).
@@ -122,14 +126,19 @@ pub fn build_sample(
         return Err(input_err(format!("{name}: t={t} out of range for episode {episode} ({len} frames)")));
     }
     let (future_frame_idx, future_clamped) = future_indices(spec, t, len);
-    let frames = ds.episode_frames(episode, &spec.image_key)?;
     let fit = |img: &Image| match spec.image_size {
         Some([h, w]) => img.resize(h, w),
         None => img.clone(),
     };
-    let image = fit(&frames[t]);
-    let future =
-        if spec.decode_future { future_frame_idx.iter().map(|&i| fit(&frames[i])).collect() } else { Vec::new() };
+    let (image, future) = if spec.decode_current || spec.decode_future {
+        let frames = ds.episode_frames(episode, &spec.image_key)?;
+        let image = if spec.decode_current { fit(&frames[t]) } else { Image { height: 0, width: 0, data: Vec::new() } };
+        let future =
+            if spec.decode_future { future_frame_idx.iter().map(|&i| fit(&frames[i])).collect() } else { Vec::new() };
+        (image, future)
+    } else {
+        (Image { height: 0, width: 0, data: Vec::new() }, Vec::new())
+    };
     let instruction = ds.instruction(episode, t)?.to_string();
     let (actions, action_mask, action_dim) = if has_actions {
         let col = ds.column(&spec.action_key).ok_or_else(|| {

@@ -23,8 +23,11 @@ pub enum FutureInput {
 /// One training batch, already on the policy's device.
 #[derive(Debug)]
 pub struct PolicyBatch {
-    /// [b, 3, H, W] float in [0, 1]: the current frames.
+    /// [b, 3, H, W] float in [0, 1]: the current frames (may be [b, 3, 0, 0] when `vision_features` is given).
     pub images: Tensor,
+    /// [b, tokens, dim]: the VLM tower's features of the current frames, precomputed by its frozen
+    /// encoder (the feature cache); used instead of `images` (see [`Policy::check_cached_vision`]).
+    pub vision_features: Option<Tensor>,
     pub instructions: Vec<String>,
     /// [b, horizon, action_dim], normalised.
     pub actions: Tensor,
@@ -96,9 +99,18 @@ impl Policy {
     /// Checks a batch: shapes against the config, instructions, finite values. Names the bad input.
     pub fn validate(&self, batch: &PolicyBatch) -> Result<()> {
         let s = self.cfg.vlm.image_size;
-        let b = batch.images.size().first().copied().unwrap_or(0);
+        let b = batch.actions.size().first().copied().unwrap_or(0);
         let h = &self.cfg.head;
-        wog_nn::check_shape("batch.images", &batch.images, &[-1, 3, s, s]).map_err(input)?;
+        match &batch.vision_features {
+            None => wog_nn::check_shape("batch.images", &batch.images, &[b, 3, s, s]).map_err(input)?,
+            Some(f) => {
+                let (p, d) = (self.vlm.num_image_tokens(), self.vlm.vision_dim());
+                wog_nn::check_shape("batch.vision_features", f, &[b, p, d]).map_err(input)?;
+                if !bool::try_from(f.isfinite().all()).unwrap_or(false) {
+                    return Err(PolicyError::Input("batch.vision_features: contains NaN or infinite values".into()));
+                }
+            }
+        }
         wog_nn::check_shape("batch.actions", &batch.actions, &[b, h.horizon, h.action_dim]).map_err(input)?;
         wog_nn::check_shape("batch.action_mask", &batch.action_mask, &[b, h.horizon]).map_err(input)?;
         wog_nn::check_shape("batch.has_actions", &batch.has_actions, &[b]).map_err(input)?;
@@ -140,7 +152,7 @@ impl Policy {
     /// The loss of one batch under `obj` (L_I, L_II, vanilla or an ablation).
     pub fn loss(&self, batch: &PolicyBatch, obj: &Objective) -> Result<LossOutput> {
         self.validate(batch)?;
-        let out = self.vlm.forward(&batch.images, &batch.instructions, self.cfg.predictor.last_k)?;
+        let out = self.vlm_forward(batch)?;
         let features = if obj.needs_future() { Some(self.future_features(batch)?) } else { None };
         let oc = match (&features, obj.future_in_head) {
             (Some(f), true) => Some(self.future.forward(f)?),
@@ -155,7 +167,7 @@ impl Policy {
             let f = features.as_ref().expect("needs_future");
             let targets = self.condition_targets(f)?;
             let preds = self.predictor.forward(&out.tail);
-            let ones = Tensor::ones([batch.images.size()[0]], (Kind::Float, self.device()));
+            let ones = Tensor::ones([batch.actions.size()[0]], (Kind::Float, self.device()));
             let mut loss_sum = Tensor::zeros([], (Kind::Float, self.device()));
             let mut cos_all = Vec::new();
             for (p, t) in preds.iter().zip(&targets) {
@@ -169,6 +181,48 @@ impl Policy {
             per_token = Some(Tensor::cat(&cos_all, 0));
         }
         Ok(LossOutput { total, flow, condition, condition_cos_per_token: per_token })
+    }
+
+    /// The VLM on a batch: from its precomputed tower features when given, else from its images.
+    fn vlm_forward(&self, batch: &PolicyBatch) -> Result<crate::vlm::VlmOutput> {
+        let k = self.cfg.predictor.last_k;
+        match &batch.vision_features {
+            Some(f) => self.vlm.forward_features(&f.to_device(self.device()), &batch.instructions, k),
+            None => self.vlm.forward(&batch.images, &batch.instructions, k),
+        }
+    }
+
+    /// Whether training may feed the VLM cached features of the current frame: its single tower must be
+    /// the future branch's single per-frame encoder (same arch, weights, block, resolution) and frozen by
+    /// `obj`, so that the cache holds exactly what the tower computes at inference.
+    pub fn check_cached_vision(&self, obj: &Objective) -> Result<()> {
+        let (v, f) = (&self.cfg.vlm.vision, &self.cfg.future.encoders);
+        let same = match (v.as_slice(), f.as_slice()) {
+            ([a], [b]) => {
+                a.arch == b.arch
+                    && a.weights == b.weights
+                    && a.second_to_last == b.second_to_last
+                    && b.image_size.unwrap_or(self.cfg.vlm.image_size) == self.cfg.vlm.image_size
+                    && a.image_size.unwrap_or(self.cfg.vlm.image_size) == self.cfg.vlm.image_size
+            }
+            _ => false,
+        };
+        if !same {
+            return Err(PolicyError::Config(
+                "cached current-frame features need one VLM tower equal to the one future encoder (arch, weights, second_to_last, image_size)".into(),
+            ));
+        }
+        if v[0].weights.is_none() {
+            return Err(PolicyError::Config(
+                "cached current-frame features need pretrained tower weights (random towers differ between the VLM and the future branch)".into(),
+            ));
+        }
+        if !obj.freeze_vision {
+            return Err(PolicyError::Config(
+                "cached current-frame features need a frozen VLM tower: set objective.freeze_vision = true".into(),
+            ));
+        }
+        Ok(())
     }
 
     /// Targets of the condition predictor, detached: O^c from the frozen future encoder, or the full features.
@@ -189,10 +243,10 @@ impl Policy {
     /// Predicted and target conditions for diagnostics: per-token cosine [tokens] over the batch.
     pub fn condition_cosine(&self, batch: &PolicyBatch) -> Result<Tensor> {
         let _guard = wog_nn::no_grad_guard();
-        let out = self.vlm.forward(&batch.images, &batch.instructions, self.cfg.predictor.last_k)?;
+        let out = self.vlm_forward(batch)?;
         let targets = self.condition_targets(&self.future_features(batch)?)?;
         let preds = self.predictor.forward(&out.tail);
-        let ones = Tensor::ones([batch.images.size()[0]], (Kind::Float, self.device()));
+        let ones = Tensor::ones([batch.actions.size()[0]], (Kind::Float, self.device()));
         Ok(Tensor::cat(&preds.iter().zip(&targets).map(|(p, t)| cosine_loss(p, t, &ones).1).collect::<Vec<_>>(), 0))
     }
 

@@ -19,24 +19,44 @@ use wog_vision::VisionEncoder;
 #[derive(Debug, Clone)]
 pub enum TextTokenizer {
     Bytes(wog_lm::tokenizer::ByteTokenizer),
+    /// A real LM tokenizer (HF `tokenizer.json` or the one embedded in a GGUF). `adds_bos`: its encodings
+    /// start with BOS, which [`TextTokenizer::encode`] strips and the prompt puts back first.
+    Lm {
+        tok: wog_lm::Tokenizer,
+        adds_bos: bool,
+    },
 }
 
 impl TextTokenizer {
+    /// Wraps a wog-lm tokenizer; whether it adds BOS is read off one probe encoding.
+    pub fn from_lm(tok: wog_lm::Tokenizer) -> std::result::Result<Self, String> {
+        let probe = tok.encode("a").map_err(|e| e.to_string())?;
+        let adds_bos = tok.bos_id().is_some() && probe.first().copied() == tok.bos_id();
+        Ok(TextTokenizer::Lm { tok, adds_bos })
+    }
+
     pub fn vocab_size(&self) -> usize {
         match self {
             TextTokenizer::Bytes(_) => wog_lm::tokenizer::ByteTokenizer::VOCAB_SIZE as usize,
+            TextTokenizer::Lm { tok, .. } => tok.vocab_size() as usize,
         }
     }
 
     pub fn encode(&self, text: &str) -> std::result::Result<Vec<i64>, String> {
         match self {
             TextTokenizer::Bytes(t) => Ok(t.encode(text)[1..].to_vec()),
+            TextTokenizer::Lm { tok, adds_bos } => {
+                let ids = tok.encode(text).map_err(|e| e.to_string())?;
+                let strip = *adds_bos && !ids.is_empty() && ids.first().copied() == tok.bos_id();
+                Ok(if strip { ids[1..].to_vec() } else { ids })
+            }
         }
     }
 
     pub fn bos_id(&self) -> Option<i64> {
         match self {
             TextTokenizer::Bytes(_) => Some(wog_lm::tokenizer::ByteTokenizer::BOS),
+            TextTokenizer::Lm { tok, adds_bos } => tok.bos_id().filter(|_| *adds_bos),
         }
     }
 }
@@ -141,6 +161,11 @@ impl Vlm {
         self.vision[0].num_tokens(self.cfg.image_size, self.cfg.image_size)
     }
 
+    /// Width of the fused tower features the projector takes.
+    pub fn vision_dim(&self) -> i64 {
+        self.vision.iter().map(|v| v.dim()).sum()
+    }
+
     /// Token ids of one instruction in the prompt template (BOS first where the tokenizer has one).
     pub fn prompt_ids(&self, instruction: &str) -> Result<Vec<i64>> {
         let instruction = instruction.trim();
@@ -171,14 +196,20 @@ impl Vlm {
 
     /// images [b, 3, H, W] in [0, 1], one instruction per image -> z and the last-k hidden states.
     pub fn forward(&self, images: &Tensor, instructions: &[String], last_k: i64) -> Result<VlmOutput> {
-        let b = images.size()[0];
+        self.forward_features(&self.vision_features(images)?, instructions, last_k)
+    }
+
+    /// The same from the towers' patch features (e.g. a frozen tower's, read from the feature cache):
+    /// features [b, p, Σ dim] -> z and the last-k hidden states.
+    pub fn forward_features(&self, features: &Tensor, instructions: &[String], last_k: i64) -> Result<VlmOutput> {
+        let b = features.size()[0];
         if instructions.len() as i64 != b {
             return Err(PolicyError::Input(format!(
                 "instructions: got {}, expected one per image ({b})",
                 instructions.len()
             )));
         }
-        let img = self.projector.forward(&self.vision_features(images)?);
+        let img = self.projector.forward(features);
         let p = img.size()[1];
         let device = img.device();
         let ids: Vec<Vec<i64>> = instructions.iter().map(|s| self.prompt_ids(s)).collect::<Result<_>>()?;

@@ -13,6 +13,7 @@ fn batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
     let o = (Kind::Float, Device::Cpu);
     PolicyBatch {
         images: Tensor::rand([b, 3, s, s], o),
+        vision_features: None,
         instructions: (0..b).map(|i| format!("task number {i}")).collect(),
         actions: Tensor::rand([b, 16, cfg.head.action_dim], o) * 2.0 - 1.0,
         action_mask: Tensor::ones([b, 16], o),

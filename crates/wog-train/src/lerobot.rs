@@ -27,6 +27,11 @@ pub struct LerobotConfig {
     /// model's frozen-encoder fingerprint); a missing or stale cache stops the run before the first step.
     #[serde(default)]
     pub feature_cache: bool,
+    /// With `feature_cache`: also read the current frame's features from the cache instead of decoding
+    /// it, for a VLM whose single vision tower is the cached encoder, frozen (checked before the first
+    /// step). Inference still encodes the live frame with the tower. No image augmentation then.
+    #[serde(default)]
+    pub cache_current_frame: bool,
 }
 
 /// The normalisation a checkpoint carries, so inference can un-normalise (`norm_stats.json`).
@@ -83,6 +88,14 @@ impl LerobotSource {
         lc.batch_size = batch_size;
         lc.seed = seed;
         let mut loader = Loader::from_mixture(&mix, &root, &cfg.sample, lc.clone()).map_err(derr)?;
+        if cfg.cache_current_frame && !cfg.feature_cache {
+            return Err(TrainError::Config("data.cache_current_frame needs data.feature_cache = true".into()));
+        }
+        if cfg.cache_current_frame && lc.augment.enabled {
+            return Err(TrainError::Config(
+                "data.cache_current_frame reads precomputed features: turn off data.loader.augment".into(),
+            ));
+        }
         if cfg.feature_cache {
             let (enc, hash) = cache_key.ok_or_else(|| {
                 TrainError::Config(
@@ -90,7 +103,7 @@ impl LerobotSource {
                         .into(),
                 )
             })?;
-            loader = attach_cache(loader, enc, hash, lc)?;
+            loader = attach_cache(loader, enc, hash, cfg.cache_current_frame, lc)?;
         }
         Ok(Self { loader, batches: 0, batch_size })
     }
@@ -101,7 +114,7 @@ fn dataset_name(p: &std::path::Path) -> String {
 }
 
 /// Re-creates the loader with every source reading its future frames from its feature cache.
-fn attach_cache(loader: Loader, encoder: &str, hash: &str, lc: LoaderConfig) -> Result<Loader> {
+fn attach_cache(loader: Loader, encoder: &str, hash: &str, current: bool, lc: LoaderConfig) -> Result<Loader> {
     let probs = loader.probs().to_vec();
     let mut sources = Vec::new();
     for s in loader.sources() {
@@ -120,6 +133,7 @@ fn attach_cache(loader: Loader, encoder: &str, hash: &str, lc: LoaderConfig) -> 
             transform: s.transform.clone(),
             stats: s.stats.clone(),
             cache: Some(Arc::new(cache)),
+            cache_current: current,
         });
     }
     drop(loader);
@@ -140,6 +154,8 @@ impl BatchSource for LerobotSource {
         let future_frames = (!b.future.is_empty()).then(|| (b.num_future, b.future));
         let future_features = (!b.future_features.is_empty())
             .then(|| (b.num_future, b.feature_shape.0, b.feature_shape.1, b.future_features));
+        let image_features =
+            (!b.image_features.is_empty()).then(|| (b.feature_shape.0, b.feature_shape.1, b.image_features));
         Ok(HostBatch {
             batch: n,
             height: b.height,
@@ -153,6 +169,7 @@ impl BatchSource for LerobotSource {
             has_actions: b.has_actions.iter().map(|&m| m as u8 as f32).collect(),
             future_frames,
             future_features,
+            image_features,
             dataset: b.dataset_ids,
         })
     }
