@@ -5,6 +5,7 @@
 //! Swapping the engine means re-implementing this crate, not the model code.
 
 pub mod attention;
+pub mod autocast;
 pub mod conv;
 pub mod io;
 pub mod layers;
