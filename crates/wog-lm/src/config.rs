@@ -215,6 +215,46 @@ impl LlamaConfig {
         serde_json::from_str(text).map_err(|e| config_err(file, format!("bad config.json: {e}")))
     }
 
+    /// The LM of an OpenVLA / Prismatic `config.json`: its `text_config` object laid over transformers'
+    /// `LlamaConfig` defaults (OpenVLA-7B stores only `model_type`, `vocab_size`, `pad_token_id` there and
+    /// relies on the Llama-2-7B defaults: 4096 wide, 32 layers, 32 heads, intermediate 11008, eps 1e-6).
+    pub fn from_openvla_file(path: impl AsRef<FsPath>) -> Result<Self> {
+        let path = path.as_ref();
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| config_err(&file, format!("cannot read: {e}")))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| config_err(&file, format!("bad JSON: {e}")))?;
+        let Some(tc) = v.get("text_config").and_then(|t| t.as_object()) else {
+            return Err(config_err(&file, "no `text_config` object: expected an OpenVLA / Prismatic config.json"));
+        };
+        let mut merged: serde_json::Map<String, serde_json::Value> = serde_json::json!({
+            "model_type": "llama",
+            "vocab_size": 32000,
+            "hidden_size": 4096,
+            "intermediate_size": 11008,
+            "num_hidden_layers": 32,
+            "num_attention_heads": 32,
+            "rms_norm_eps": 1e-6,
+            "max_position_embeddings": 2048,
+            "tie_word_embeddings": false,
+            "bos_token_id": 1,
+            "eos_token_id": 2,
+        })
+        .as_object()
+        .cloned()
+        .unwrap_or_default();
+        if !tc.contains_key("rope_theta") && !tc.contains_key("rope_parameters") {
+            merged.insert("rope_theta".into(), 10000.0.into());
+        }
+        for (k, val) in tc {
+            if !val.is_null() {
+                merged.insert(k.clone(), val.clone());
+            }
+        }
+        serde_json::from_value(serde_json::Value::Object(merged))
+            .map_err(|e| config_err(&file, format!("bad text_config: {e}")))
+    }
+
     /// Reads and parses a config.json file.
     pub fn from_file(path: impl AsRef<FsPath>) -> Result<Self> {
         let path = path.as_ref();
