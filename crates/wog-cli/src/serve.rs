@@ -3,19 +3,30 @@
 
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use wog_model::Policy;
 use wog_nn::{Kind, Tensor};
 use wog_serve::{ActionChunk, ImageU8, Observation, PolicyBackend, ServeConfig, ServerMetadata};
 use wog_train::lerobot::ActionNorm;
 
-/// A loaded checkpoint as a [`PolicyBackend`]: one `act_batch` per fused batch, then per-chunk un-normalisation
-/// with the checkpoint's `norm_stats.json` when it has one.
+/// A loaded checkpoint as a [`PolicyBackend`]: one `act_batch_seeded` per fused batch (each row's noise from its
+/// observation's `noise_seed`, so fusing requests never changes an answer), then per-chunk un-normalisation with
+/// the checkpoint's `norm_stats.json` when it has one.
 pub struct WogBackend {
     /// libtorch modules are not `Sync`; the server calls from one inference thread, the lock only makes it sound.
     policy: Mutex<Policy>,
     norm: Option<ActionNorm>,
     meta: ServerMetadata,
+    /// Forward passes run and observations answered (for tests and the benchmark).
+    calls: AtomicUsize,
+    rows: AtomicUsize,
+}
+
+/// The seed an observation without `noise_seed` gets here: the server's default for the first request of its first
+/// connection, so `wog act` answers exactly what a fresh `wog serve` answers its first request.
+pub fn default_seed() -> u64 {
+    wog_serve::request_seed(ServeConfig::default().noise_seed, 0, 0)
 }
 
 impl WogBackend {
@@ -30,6 +41,11 @@ impl WogBackend {
             })?),
             None => None,
         };
+        Ok(Self::from_policy(policy, norm))
+    }
+
+    /// Wraps a policy already in memory (`norm`: how to un-normalise its chunks; `None` leaves them normalised).
+    pub fn from_policy(policy: Policy, norm: Option<ActionNorm>) -> Self {
         let s = policy.cfg.vlm.image_size as usize;
         let meta = ServerMetadata {
             model: policy.cfg.name.clone(),
@@ -40,7 +56,12 @@ impl WogBackend {
             state_dim: None,
             extras: vec![],
         };
-        Ok(Self { policy: Mutex::new(policy), norm, meta })
+        Self { policy: Mutex::new(policy), norm, meta, calls: AtomicUsize::new(0), rows: AtomicUsize::new(0) }
+    }
+
+    /// (forward passes, observations answered) so far: rows / calls is the mean fused batch size.
+    pub fn stats(&self) -> (usize, usize) {
+        (self.calls.load(Ordering::Relaxed), self.rows.load(Ordering::Relaxed))
     }
 
     /// Whether the chunks this backend returns are still in the normalised space (no `norm_stats.json`).
@@ -63,12 +84,15 @@ impl WogBackend {
             pixels.extend_from_slice(&o.image.data);
         }
         let prompts: Vec<String> = obs.iter().map(|o| o.prompt.clone()).collect();
+        let seeds: Vec<u64> = obs.iter().map(|o| o.noise_seed.unwrap_or_else(default_seed)).collect();
         let (h, d) = (self.meta.action_horizon, self.meta.action_dim);
         let images = Tensor::from_slice(&pixels).view([obs.len() as i64, s as i64, s as i64, 3]);
         let out = {
             let policy = self.policy.lock().map_err(|_| anyhow::anyhow!("the policy lock is poisoned"))?;
-            policy.act_batch(&images, &prompts)?
+            policy.act_batch_seeded(&images, &prompts, &seeds)?
         };
+        self.calls.fetch_add(1, Ordering::Relaxed);
+        self.rows.fetch_add(obs.len(), Ordering::Relaxed);
         let flat: Vec<f32> =
             Vec::<f32>::try_from(&out.to_kind(Kind::Float).to_device(wog_nn::Device::Cpu).flatten(0, -1))?;
         if flat.len() != obs.len() * h * d {
@@ -156,7 +180,7 @@ pub fn act(checkpoint: &Path, image: &Path, prompt: &str, resize: bool, device: 
     } else {
         img
     };
-    let obs = Observation { image: img, wrist_image: None, state: None, prompt: prompt.to_string() };
+    let obs = Observation { image: img, wrist_image: None, state: None, prompt: prompt.to_string(), noise_seed: None };
     let chunk = backend.infer(std::slice::from_ref(&obs))?.remove(0);
     let rows: Vec<&[f32]> = (0..chunk.horizon).map(|t| chunk.row(t)).collect();
     println!("{}", serde_json::to_string(&serde_json::json!({ "actions": rows, "normalised": backend.normalised() }))?);

@@ -30,6 +30,9 @@ pub struct ServeConfig {
     pub queue_capacity: usize,
     /// Tokio I/O threads used by [`crate::serve_blocking`] (inference has its own thread). 1 measured best on 2 cores.
     pub io_threads: usize,
+    /// The server seed: a request without `noise_seed` gets [`crate::request_seed`]`(noise_seed, connection,
+    /// request)`, connection = accept order from 0, request = index on that connection from 0.
+    pub noise_seed: u64,
 }
 
 impl Default for ServeConfig {
@@ -48,6 +51,7 @@ impl Default for ServeConfig {
             max_connections: 256,
             queue_capacity: 1024,
             io_threads: 1,
+            noise_seed: 0,
         }
     }
 }

@@ -42,6 +42,12 @@ pub enum ServeError {
     WorkerGone,
     #[error("chunk execution: {0}")]
     Chunk(String),
+    /// The server answered with an error line (a text frame), as openpi_client's `RuntimeError`.
+    #[error("server error: {0}")]
+    Remote(String),
+    /// The client side of [`crate::client::PolicyClient`] failed (connect, handshake, socket, bad reply).
+    #[error("client: {0}")]
+    Client(String),
 }
 
 /// Makes client-supplied text safe for a one-line error: control characters escaped, at most `max` chars.

@@ -10,9 +10,12 @@
 //! - each reply is `{"actions": <float32 [horizon, action_dim]>, "server_timing": {"infer_ms", "prev_total_ms"},
 //!   "policy_timing": {"infer_ms"}}` (`prev_total_ms` from the second reply on, as openpi);
 //! - a bad request gets one text frame (one line; the client raises `RuntimeError`), then close 1011;
+//! - an optional request key `noise_seed` (int) seeds the policy's noise for that request; without it the server
+//!   assigns [`request_seed`]`(ServeConfig::noise_seed, connection, request)`, so answers never depend on batching;
 //! - `GET /healthz` answers 200; with [`ServeConfig::api_key`] the upgrade needs `Authorization: Api-Key <key>`.
 
 pub mod chunking;
+pub mod client;
 pub mod config;
 pub mod error;
 pub mod msgpack;
@@ -23,11 +26,12 @@ pub mod testing;
 pub mod worker;
 
 pub use chunking::{AdaptiveEnsembler, ReplanExecutor};
+pub use client::PolicyClient;
 pub use config::ServeConfig;
 pub use error::{ProtocolError, ServeError};
 pub use protocol::{
     decode_observation, decode_reply, encode_metadata, encode_observation, encode_reply, ActionChunk, ImageU8,
     MetaValue, Observation, Reply, ReplyTiming, ServerMetadata,
 };
-pub use server::{bind, serve, serve_blocking, BoundServer, ServerHandle};
+pub use server::{bind, request_seed, serve, serve_blocking, BoundServer, ServerHandle};
 pub use worker::PolicyBackend;

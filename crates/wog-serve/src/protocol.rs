@@ -10,6 +10,9 @@ pub const KEY_IMAGE: &str = "observation/image";
 pub const KEY_WRIST: &str = "observation/wrist_image";
 pub const KEY_STATE: &str = "observation/state";
 pub const KEY_PROMPT: &str = "prompt";
+/// Optional request key (a wog extension; openpi's clients never send it): a non-negative integer (msgpack int or
+/// numpy integer scalar) seeding the policy's initial noise for this request, for reproducible answers.
+pub const KEY_NOISE_SEED: &str = "noise_seed";
 
 /// An RGB image, row-major `[height, width, 3]` uint8.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -69,6 +72,9 @@ pub struct Observation {
     /// `observation/state`, `[state_dim]` (any numeric dtype on the wire, converted to f32).
     pub state: Option<Vec<f32>>,
     pub prompt: String,
+    /// `noise_seed`: seeds the initial noise of this request's chunk. The server fills it in when the client
+    /// leaves it out (see [`crate::request_seed`]), so every observation reaching a backend has one.
+    pub noise_seed: Option<u64>,
 }
 
 /// An un-normalised action chunk, row-major `[horizon, action_dim]`.
@@ -209,7 +215,7 @@ pub fn encode_reply(chunk: &ActionChunk, t: &ReplyTiming) -> Vec<u8> {
 
 /// Encodes an observation as openpi_client's `msgpack_numpy.Packer().pack(obs)` would (state as `<f4`).
 pub fn encode_observation(obs: &Observation) -> Vec<u8> {
-    let n = 2 + obs.wrist_image.is_some() as usize + obs.state.is_some() as usize;
+    let n = 2 + obs.wrist_image.is_some() as usize + obs.state.is_some() as usize + obs.noise_seed.is_some() as usize;
     let mut w = Writer::with_capacity(obs.image.data.len() * 2 + 256);
     w.map_len(n);
     w.str(KEY_IMAGE);
@@ -224,6 +230,10 @@ pub fn encode_observation(obs: &Observation) -> Vec<u8> {
     }
     w.str(KEY_PROMPT);
     w.str(&obs.prompt);
+    if let Some(seed) = obs.noise_seed {
+        w.str(KEY_NOISE_SEED);
+        w.uint(seed);
+    }
     w.into_bytes()
 }
 
@@ -321,7 +331,33 @@ pub fn decode_observation(bytes: &[u8], cfg: &ServeConfig) -> Result<Observation
             None => return Err(ProtocolError::MissingKey(KEY_PROMPT.into())),
         },
     };
-    Ok(Observation { image, wrist_image, state, prompt })
+    let noise_seed = match get(KEY_NOISE_SEED) {
+        None | Some(Value::Nil) => None,
+        Some(v) => Some(seed_from(v)?),
+    };
+    Ok(Observation { image, wrist_image, state, prompt, noise_seed })
+}
+
+/// `noise_seed`: a msgpack int >= 0, or openpi's numpy scalar map with an integer `b'data'`.
+fn seed_from(v: &Value<'_>) -> Result<u64, ProtocolError> {
+    let int = |v: &Value<'_>| match v {
+        Value::Int(i) if *i >= 0 => Some(*i as u64),
+        Value::UInt(u) => Some(*u),
+        _ => None,
+    };
+    let found = match v {
+        Value::Map(pairs) if pairs.iter().any(|(k, _)| matches!(k, Value::Bin(b) if *b == b"__npgeneric__")) => {
+            pairs.iter().find_map(|(k, x)| match k {
+                Value::Bin(b) if *b == b"data" => int(x),
+                _ => None,
+            })
+        }
+        v => int(v),
+    };
+    found.ok_or_else(|| {
+        let got = if let Value::Int(i) = v { i.to_string() } else { v.kind().to_string() };
+        bad(KEY_NOISE_SEED, format!("expected a non-negative integer, got {got}"))
+    })
 }
 
 /// A decoded reply (what a Rust client sees).

@@ -27,6 +27,22 @@ use crate::protocol::{decode_observation, encode_metadata, encode_reply, ReplyTi
 use crate::worker::{InferenceQueue, PolicyBackend};
 
 const MAX_HEAD_BYTES: usize = 16 * 1024;
+
+/// splitmix64's finaliser: a bijective 64-bit mix.
+fn mix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e3779b97f4a7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
+    z ^ (z >> 31)
+}
+
+/// The noise seed the server gives request number `request` (from 0) of connection number `connection` (accept
+/// order, from 0) when the request carries no `noise_seed`: `mix(mix(mix(server_seed) ^ connection) ^ request)`
+/// with splitmix64's `mix`. It depends on neither timing nor batching, so a run is reproducible from the server
+/// seed and the order clients connect in.
+pub fn request_seed(server_seed: u64, connection: u64, request: u64) -> u64 {
+    mix64(mix64(mix64(server_seed) ^ connection) ^ request)
+}
 const HEAD_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// A bound, not yet running server (lets tests bind port 0 and learn the port).
@@ -118,6 +134,7 @@ impl BoundServer {
         let queue = InferenceQueue::start(self.backend.clone(), cfg.max_batch, batch_timeout, capacity);
         let metadata = self.metadata;
         let permits = Arc::new(Semaphore::new(cfg.max_connections));
+        let mut connection: u64 = 0;
         tracing::info!("wog-serve listening on ws://{} (max_batch {})", self.addr, cfg.max_batch);
         loop {
             let permit = tokio::select! {
@@ -136,10 +153,12 @@ impl BoundServer {
                 _ = &mut stop => return Ok(()),
             };
             let (cfg, queue, metadata) = (cfg.clone(), queue.clone(), metadata.clone());
+            let conn = Conn { peer, index: connection };
+            connection += 1;
             tokio::spawn(async move {
                 let _permit = permit;
                 let _ = stream.set_nodelay(true);
-                handle_connection(stream, peer, cfg, queue, metadata).await;
+                handle_connection(stream, conn, cfg, queue, metadata).await;
             });
         }
     }
@@ -253,13 +272,20 @@ fn classify_head(buf: &[u8], cfg: &ServeConfig) -> Head {
 
 type Ws = WebSocketStream<Prefixed<TcpStream>>;
 
+/// Who a connection is: its peer address and its accept index (for [`request_seed`]).
+struct Conn {
+    peer: SocketAddr,
+    index: u64,
+}
+
 async fn handle_connection(
     mut stream: TcpStream,
-    peer: SocketAddr,
+    conn: Conn,
     cfg: Arc<ServeConfig>,
     queue: InferenceQueue,
     metadata: Arc<Vec<u8>>,
 ) {
+    let peer = conn.peer;
     let head = match tokio::time::timeout(HEAD_TIMEOUT, read_head(&mut stream)).await {
         Ok(Ok(h)) => h,
         Ok(Err(e)) => {
@@ -295,6 +321,7 @@ async fn handle_connection(
         return;
     }
     let mut prev_total_ms: Option<f64> = None;
+    let mut request: u64 = 0;
     loop {
         let start = Instant::now();
         let msg = match ws.next().await {
@@ -321,7 +348,7 @@ async fn handle_connection(
             Message::Close(_) => break,
             Message::Ping(_) | Message::Pong(_) | Message::Frame(_) => continue,
         };
-        let obs = match decode_observation(&bytes, &cfg) {
+        let mut obs = match decode_observation(&bytes, &cfg) {
             Ok(o) => o,
             Err(e) => {
                 tracing::info!("{peer}: {e}");
@@ -330,6 +357,8 @@ async fn handle_connection(
             }
         };
         drop(bytes);
+        obs.noise_seed = Some(obs.noise_seed.unwrap_or_else(|| request_seed(cfg.noise_seed, conn.index, request)));
+        request += 1;
         let t_submit = Instant::now();
         let result = match queue.submit(obs) {
             Ok(rx) => rx.await.unwrap_or(Err(ServeError::WorkerGone)),

@@ -1,5 +1,7 @@
-//! The request decoder and reply encoder: round trips, every documented error, and a property test that no
-//! input (random, truncated or mutated) makes the decoder panic.
+//! The request decoder and reply encoder: round trips, every documented error, and property tests that no input
+//! (random bytes, truncated or mutated frames, adversarial array maps: str keys, object/unicode/void dtypes, huge or
+//! negative shapes) makes the decoder panic and that every refusal is one line. The 100 MB frame is refused by the
+//! server before decoding (`tests/server.rs`).
 
 mod common;
 
@@ -142,8 +144,114 @@ fn state_dtypes_convert_and_state_dim_is_checked() {
     assert!(e.to_string().contains("expected shape [8], got [2]"), "{e}");
 }
 
+#[test]
+fn noise_seed_is_optional_and_read_as_int_or_numpy_scalar() {
+    let o = wog_serve::Observation { noise_seed: Some(u64::MAX - 5), ..common::obs(3, 4, false) };
+    assert_eq!(decode_observation(&encode_observation(&o), &cfg()).unwrap(), o);
+    assert_eq!(decode_observation(&encode_observation(&common::obs(3, 4, false)), &cfg()).unwrap().noise_seed, None);
+    let with_seed = |seed: &dyn Fn(&mut Writer)| {
+        let mut w = Writer::new();
+        w.map_len(3);
+        w.str("observation/image");
+        write_array(&mut w, "|u1", &[1, 1, 3], &[1, 2, 3]);
+        w.str("prompt");
+        w.str("p");
+        w.str("noise_seed");
+        seed(&mut w);
+        decode_observation(&w.into_bytes(), &cfg()).map(|o| o.noise_seed)
+    };
+    // np.int64(42) under openpi's msgpack_numpy: {b"__npgeneric__": True, b"data": 42, b"dtype": "<i8"}.
+    let np = with_seed(&|w| {
+        w.map_len(3);
+        w.bin(b"__npgeneric__");
+        w.bool(true);
+        w.bin(b"data");
+        w.int(42);
+        w.bin(b"dtype");
+        w.str("<i8");
+    });
+    assert_eq!(np, Ok(Some(42)));
+    assert_eq!(with_seed(&|w| w.nil()), Ok(None));
+    for (bad, want) in [(&(|w: &mut Writer| w.int(-1)) as &dyn Fn(&mut Writer), "got -1"), (&|w| w.str("7"), "got str")]
+    {
+        let e = with_seed(bad).unwrap_err().to_string();
+        assert!(e.contains("'noise_seed': expected a non-negative integer") && e.contains(want), "{e}");
+    }
+}
+
+/// One adversarial `observation/image` value: an array map whose keys are randomly str or bin, entries randomly
+/// missing or duplicated, with arbitrary dtype strings (object, unicode, void, big-endian, garbage) and shapes.
+fn adversarial_array(
+    w: &mut Writer,
+    keys_bin: [bool; 4],
+    present: [bool; 4],
+    dtype: &str,
+    shape: &[u64],
+    negative_dim: bool,
+    data_len: usize,
+) {
+    let n = present.iter().filter(|&&p| p).count();
+    w.map_len(n);
+    let key = |w: &mut Writer, bin: bool, k: &str| if bin { w.bin(k.as_bytes()) } else { w.str(k) };
+    if present[0] {
+        key(w, keys_bin[0], "__ndarray__");
+        w.bool(true);
+    }
+    if present[1] {
+        key(w, keys_bin[1], "data");
+        w.bin(&vec![9u8; data_len]);
+    }
+    if present[2] {
+        key(w, keys_bin[2], "dtype");
+        w.str(dtype);
+    }
+    if present[3] {
+        key(w, keys_bin[3], "shape");
+        w.array_len(shape.len() + negative_dim as usize);
+        shape.iter().for_each(|&d| w.uint(d));
+        if negative_dim {
+            w.int(-2);
+        }
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 2000, failure_persistence: None, .. ProptestConfig::default() })]
+
+    #[test]
+    fn decoder_never_panics_on_adversarial_array_maps(
+        keys_bin in any::<[bool; 4]>(),
+        present in any::<[bool; 4]>(),
+        dtype in prop::sample::select(vec![
+            "|u1", "|O", "O", "<U4", "|V8", "|S3", ">f4", "<f4", "<f8", "<i8", ">u2", "<c8", "|b1", "<M8[ns]", "", "zz",
+        ]),
+        shape in proptest::collection::vec(prop::sample::select(vec![0u64, 1, 2, 3, 4, 255, 1 << 31, u64::MAX]), 0..5),
+        negative_dim in any::<bool>(),
+        data_len in prop::sample::select(vec![0usize, 1, 3, 12, 48, 96, 300]),
+        expected in prop::option::of((1usize..5, 1usize..5)),
+        resize in any::<bool>(),
+    ) {
+        let frame = request(|w| adversarial_array(w, keys_bin, present, dtype, &shape, negative_dim, data_len), true);
+        let c = ServeConfig { expected_image: expected, resize_images: resize, ..cfg() };
+        match decode_observation(&frame, &c) {
+            Ok(o) => {
+                // Only a well-formed, binary-keyed uint8 HWC array can pass, and its pixels are all there.
+                prop_assert!(keys_bin.iter().zip(&present).all(|(b, p)| *b || !*p));
+                prop_assert_eq!(dtype, "|u1");
+                prop_assert_eq!(o.image.data.len(), o.image.height * o.image.width * 3);
+                if let Some((h, w)) = expected {
+                    prop_assert_eq!((o.image.height, o.image.width), (h, w));
+                }
+            }
+            Err(e) => {
+                let line = e.to_string();
+                prop_assert!(!line.contains('\n') && line.starts_with("bad request"), "{}", line);
+                if dtype.contains('O') && keys_bin.iter().all(|&b| b) && present.iter().all(|&p| p) {
+                    prop_assert!(line.contains("object dtype"), "{}", line);
+                }
+            }
+        }
+    }
 
     #[test]
     fn decoder_never_panics_on_random_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..512)) {

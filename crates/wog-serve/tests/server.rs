@@ -1,6 +1,6 @@
 //! The server over real sockets with a Rust websocket client: metadata, replies, health check, API key,
 //! malformed frames (each gets an error line + close 1011 and the server keeps serving), a 100 MB frame,
-//! 32 concurrent clients, and cross-client batching that does not change any answer.
+//! 32 concurrent clients, cross-client batching that does not change any answer, and per-request noise seeds.
 
 mod common;
 
@@ -247,4 +247,97 @@ async fn panicking_backend_fails_one_request_and_worker_survives() {
     let o = obs(2, 16, false);
     assert_eq!(infer(&mut ok, &o).await.actions, reference.expected(&o));
     server.shutdown().await.unwrap();
+}
+
+/// Echoes each observation's `noise_seed` as its chunk: [4, 1], 16 bits per value (exact in f32), high bits first.
+struct SeedEcho(std::sync::Mutex<Vec<usize>>);
+
+impl wog_serve::PolicyBackend for SeedEcho {
+    fn metadata(&self) -> wog_serve::ServerMetadata {
+        wog_serve::ServerMetadata {
+            model: "seed-echo".into(),
+            action_dim: 1,
+            action_horizon: 4,
+            norm_key: None,
+            image_size: None,
+            state_dim: None,
+            extras: vec![],
+        }
+    }
+    fn infer_batch(&self, obs: &[wog_serve::Observation]) -> Result<Vec<wog_serve::ActionChunk>, String> {
+        self.0.lock().unwrap().push(obs.len());
+        obs.iter()
+            .map(|o| {
+                let s = o.noise_seed.ok_or("the server passed an observation without a noise_seed")?;
+                let data = (0..4).map(|i| ((s >> (48 - 16 * i)) & 0xffff) as f32).collect();
+                wog_serve::ActionChunk::new(4, 1, data)
+            })
+            .collect()
+    }
+}
+
+fn echoed(r: &wog_serve::Reply) -> u64 {
+    r.actions.data.iter().fold(0u64, |acc, &v| (acc << 16) | v as u64)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_request_gets_a_batch_independent_noise_seed() {
+    for max_batch in [1usize, 8] {
+        let backend = Arc::new(SeedEcho(Default::default()));
+        let cfg = ServeConfig {
+            host: "127.0.0.1".into(),
+            port: 0,
+            max_batch,
+            batch_timeout_ms: 30,
+            noise_seed: 7,
+            ..ServeConfig::default()
+        };
+        let server = wog_serve::bind(cfg, backend.clone()).await.unwrap().spawn();
+        let addr = server.local_addr();
+        // Connect in a known order (connection index = accept order), then send concurrently.
+        let mut clients = vec![];
+        for _ in 0..4 {
+            clients.push(connect_meta(addr).await.0);
+        }
+        let tasks: Vec<_> = clients
+            .into_iter()
+            .enumerate()
+            .map(|(c, mut ws)| {
+                tokio::spawn(async move {
+                    for r in 0..3u64 {
+                        let own = (r == 1).then_some(1_000_000_007 * (c as u64 + 1));
+                        let o = wog_serve::Observation { noise_seed: own, ..obs(r, 8, false) };
+                        let want = own.unwrap_or_else(|| wog_serve::request_seed(7, c as u64, r));
+                        assert_eq!(echoed(&infer(&mut ws, &o).await), want, "client {c} request {r}");
+                    }
+                })
+            })
+            .collect();
+        for t in tasks {
+            t.await.expect("client task");
+        }
+        let sizes = backend.0.lock().unwrap().clone();
+        assert_eq!(sizes.iter().sum::<usize>(), 12);
+        if max_batch > 1 {
+            assert!(sizes.iter().any(|&s| s > 1), "4 concurrent clients never shared a batch: {sizes:?}");
+        }
+        // A seed that is not a non-negative integer is one error line.
+        let (mut ws, _) = connect_meta(addr).await;
+        let mut w = Writer::new();
+        w.map_len(3);
+        w.str("observation/image");
+        write_array(&mut w, "|u1", &[2, 2, 3], &[0; 12]);
+        w.str("prompt");
+        w.str("go");
+        w.str("noise_seed");
+        w.int(-3);
+        let line = expect_error(&mut ws, w.into_bytes()).await;
+        assert!(line.contains("'noise_seed': expected a non-negative integer, got -3"), "{line}");
+        server.shutdown().await.unwrap();
+    }
+    // The documented derivation: distinct per connection and per request, fixed by the server seed.
+    let s: std::collections::HashSet<u64> =
+        (0..4).flat_map(|c| (0..100).map(move |r| wog_serve::request_seed(7, c, r))).collect();
+    assert_eq!(s.len(), 400);
+    assert_ne!(wog_serve::request_seed(7, 0, 0), wog_serve::request_seed(8, 0, 0));
 }

@@ -33,6 +33,7 @@ fn observation(seed: u64, size: usize) -> Observation {
         wrist_image: Some(ImageU8::new(size, size, pix(5)).expect("size")),
         state: Some((0..8).map(|i| i as f32 * 0.1).collect()),
         prompt: "put the red block in the drawer".into(),
+        noise_seed: None,
     }
 }
 

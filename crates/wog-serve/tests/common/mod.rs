@@ -66,5 +66,6 @@ pub fn obs(seed: u64, size: usize, wrist: bool) -> Observation {
         wrist_image: wrist.then(|| ImageU8::new(size, size, pix(5)).unwrap()),
         state: Some((0..8).map(|i| (seed as f32) * 0.1 + i as f32).collect()),
         prompt: format!("pick up block {seed}"),
+        noise_seed: None,
     }
 }
