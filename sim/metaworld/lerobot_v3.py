@@ -187,6 +187,10 @@ class LeRobotV3Writer:
         st.width, st.height, st.pix_fmt = w, h, "yuv420p"
         st.codec_context.time_base = Fraction(1, self.fps)
         st.options = {"crf": str(self.crf), "g": str(self.gop)}
+        if codec == "libx264":
+            # No B-frames: with g=2 a B-frame between two key frames makes LeRobot's torchcodec reader (approximate
+            # seeking by frame index) return the next frame (tools/lerobot/check_compat.py catches it).
+            st.options["bf"] = "0"
         return {"container": c, "stream": st, "path": path, "ci": ci, "fi": fi, "frames": 0}
 
     def _encode(self, v: dict, frames: np.ndarray) -> None:

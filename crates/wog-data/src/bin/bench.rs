@@ -151,6 +151,7 @@ fn main() -> wog_data::Result<()> {
             transform: ActionTransform::Identity,
             stats,
             cache,
+            cache_current: false,
         };
         let cfg = LoaderConfig { batch_size: bs, workers: 2, prefetch: 4, seed: 0, ..Default::default() };
         let mut l = Loader::new(vec![src], vec![1.0], cfg)?;

@@ -247,6 +247,7 @@ pub struct VideoEncoder {
     width: u32,
     height: u32,
     frames: i64,
+    bytes: u64,
     yuv: Frame,
     src: Frame,
 }
@@ -287,7 +288,14 @@ impl VideoEncoder {
             let mut dict = ff::Dictionary::new();
             dict.set("crf", &opts.crf.to_string());
             match *name {
-                "libx264" => dict.set("preset", "veryfast"),
+                // No B-frames: with g=2, x264's B-frames sit between two key frames in decode order, and
+                // LeRobot's torchcodec reader (approximate seek mode, frame index = round(t * fps)) then lands
+                // on the next key frame and returns the frame after the one asked for (caught by
+                // tools/lerobot/check_compat.py: "query timestamps violate the tolerance").
+                "libx264" => {
+                    dict.set("preset", "veryfast");
+                    dict.set("bf", "0");
+                }
                 "libsvtav1" => dict.set("preset", "10"),
                 _ => dict.set("cpu-used", "8"),
             }
@@ -318,6 +326,7 @@ impl VideoEncoder {
             width,
             height,
             frames: 0,
+            bytes: 0,
             yuv: Frame::empty(),
             src: Frame::new(Pixel::RGB24, width, height),
         })
@@ -328,7 +337,11 @@ impl VideoEncoder {
         self.frames
     }
 
-    /// Bytes written so far (approximate, for file-size rollover).
+    /// Encoded bytes so far (packet payloads; the file on disk lags behind by FFmpeg's I/O buffer).
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+
     pub fn path(&self) -> &Path {
         &self.path
     }
@@ -360,6 +373,7 @@ impl VideoEncoder {
         while self.encoder.receive_packet(&mut pkt).is_ok() {
             pkt.set_stream(0);
             pkt.set_duration(1);
+            self.bytes += pkt.size() as u64;
             pkt.rescale_ts(self.enc_tb, self.ost_tb);
             pkt.write_interleaved(&mut self.octx).map_err(|e| file_err(&self.path, format!("write failed: {e}")))?;
         }

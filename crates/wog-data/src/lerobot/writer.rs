@@ -327,10 +327,7 @@ impl LeRobotWriter {
                 ImageStorage::Video(opts) => {
                     let opts = opts.clone();
                     let roll = match self.videos.get(&k) {
-                        Some(v) => {
-                            let size = std::fs::metadata(v.enc.path()).map(|m| m.len()).unwrap_or(0);
-                            size as f64 / 1e6 >= self.video_file_mb
-                        }
+                        Some(v) => v.enc.bytes() as f64 / 1e6 >= self.video_file_mb,
                         None => false,
                     };
                     if roll {

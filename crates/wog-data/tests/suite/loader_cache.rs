@@ -17,6 +17,7 @@ fn source(ds: Arc<LeRobotDataset>, cache: Option<Arc<FeatureCache>>) -> Source {
         transform: ActionTransform::Identity,
         stats,
         cache,
+        cache_current: false,
     }
 }
 
