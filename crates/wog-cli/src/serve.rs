@@ -186,3 +186,110 @@ pub fn act(checkpoint: &Path, image: &Path, prompt: &str, resize: bool, device: 
     println!("{}", serde_json::to_string(&serde_json::json!({ "actions": rows, "normalised": backend.normalised() }))?);
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    //! Batching through the real server with a real (tiny, random) policy does not change any client's answer.
+    use super::*;
+    use wog_serve::{ImageU8, PolicyClient};
+
+    /// Batched kernels reassociate float sums (GEMM blocking for b = 1 vs b = 6, masked left padding of shorter
+    /// prompts), so chunks agree to this absolute tolerance on normalised actions of magnitude ~1 (measured: at
+    /// most 3.6e-7).
+    const TOL: f32 = 1e-5;
+
+    fn backend() -> Arc<WogBackend> {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/models/tiny.toml");
+        let cfg = wog_model::PolicyConfig::from_file(&path).unwrap();
+        let policy = Policy::new(&cfg, wog_nn::Device::Cpu, 5).unwrap();
+        // The head's adaLN-Zero / final layers start at zero; perturb them so chunks depend on image and prompt.
+        wog_nn::manual_seed(9);
+        wog_nn::no_grad(|| {
+            for (name, mut t) in wog_nn::io::named_variables(&policy.vs) {
+                if name.starts_with("head.") {
+                    let _ = t.g_add_(&(t.randn_like() * 0.05));
+                }
+            }
+        });
+        Arc::new(WogBackend::from_policy(policy, None))
+    }
+
+    fn observations() -> Vec<Observation> {
+        let prompts = ["push", "open the drawer", "pick up the red block and put it in the bowl", "reach", "a", "b c"];
+        prompts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let data = (0..32 * 32 * 3).map(|k| ((k * (i + 3) * 7 + i * 13) % 256) as u8).collect();
+                Observation {
+                    image: ImageU8::new(32, 32, data).unwrap(),
+                    wrist_image: None,
+                    state: None,
+                    prompt: p.to_string(),
+                    noise_seed: Some(100 + i as u64),
+                }
+            })
+            .collect()
+    }
+
+    fn max_diff(a: &ActionChunk, b: &ActionChunk) -> f32 {
+        assert_eq!((a.horizon, a.action_dim), (b.horizon, b.action_dim));
+        a.data.iter().zip(&b.data).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn batched_and_one_by_one_replies_agree_through_the_server() {
+        let obs = observations();
+        let rt = tokio_rt(2).unwrap();
+        rt.block_on(async {
+            // One by one: max_batch 1, a single client sending the requests in turn.
+            let solo = backend();
+            let cfg = ServeConfig { port: 0, max_batch: 1, ..ServeConfig::default() };
+            let server = wog_serve::bind(cfg, solo.clone()).await.unwrap().spawn();
+            let addr = server.local_addr().to_string();
+            let mut c = PolicyClient::connect(&addr, None).await.unwrap();
+            // Without a noise_seed, the first request of the first connection gets `wog act`'s default seed.
+            let unseeded = Observation { noise_seed: None, ..obs[0].clone() };
+            let first = c.infer(&unseeded).await.unwrap().actions;
+            let direct = solo.infer(std::slice::from_ref(&unseeded)).unwrap().remove(0);
+            assert!(max_diff(&first, &direct) <= TOL, "default seed differs from wog act's");
+            let mut alone = vec![];
+            for o in &obs {
+                alone.push(c.infer(o).await.unwrap().actions);
+            }
+            c.close().await;
+            server.shutdown().await.unwrap();
+            assert_eq!(solo.stats(), (8, 8), "1 unseeded + 1 direct + 6, one forward pass each");
+
+            // Batched: 6 clients send at once; the worker waits up to 300 ms to fuse them.
+            let fused = backend();
+            let cfg = ServeConfig { port: 0, max_batch: 8, batch_timeout_ms: 300, ..ServeConfig::default() };
+            let server = wog_serve::bind(cfg, fused.clone()).await.unwrap().spawn();
+            let addr = server.local_addr().to_string();
+            let mut clients = vec![];
+            for _ in &obs {
+                clients.push(PolicyClient::connect(&addr, None).await.unwrap());
+            }
+            let tasks: Vec<_> = clients
+                .into_iter()
+                .zip(obs.clone())
+                .map(|(mut c, o)| tokio::spawn(async move { c.infer(&o).await.unwrap().actions }))
+                .collect();
+            let mut together = vec![];
+            for t in tasks {
+                together.push(t.await.unwrap());
+            }
+            server.shutdown().await.unwrap();
+            let (calls, rows) = fused.stats();
+            assert_eq!(rows, obs.len());
+            assert!(calls < rows, "the 6 requests were never fused ({calls} forward passes)");
+            for (i, (a, b)) in alone.iter().zip(&together).enumerate() {
+                let d = max_diff(a, b);
+                eprintln!("client {i}: max |batched - one by one| = {d:e}");
+                assert!(d <= TOL, "client {i}: batched reply differs from the one-by-one reply by {d:e} (> {TOL:e})");
+            }
+            // Not vacuous: different requests get different chunks.
+            assert!(max_diff(&alone[0], &alone[1]) > 1e-3);
+        });
+    }
+}

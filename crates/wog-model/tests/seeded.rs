@@ -6,8 +6,9 @@ use wog_model::Policy;
 use wog_nn::{Device, Kind, Tensor};
 
 /// Batched kernels may reassociate float sums (different GEMM blocking for b = 1 and b = 4, masked padding of
-/// shorter prompts), so rows agree to this absolute tolerance on actions of magnitude ~1, not bit for bit.
-const TOL: f64 = 1e-4;
+/// shorter prompts), so rows agree to this absolute tolerance on actions of magnitude ~1, not bit for bit
+/// (measured: at most 2.4e-7).
+const TOL: f64 = 1e-5;
 
 fn tiny() -> PolicyConfig {
     PolicyConfig::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/models/tiny.toml")).unwrap()
@@ -58,6 +59,7 @@ fn batching_does_not_change_any_rows_answer() {
     assert_eq!(batched.size(), vec![4, 16, 2]);
     for (i, s) in single.iter().enumerate() {
         let d = max_diff(&batched.get(i as i64), s);
+        eprintln!("row {i}: max |batched - alone| = {d:e}");
         assert!(d <= TOL, "row {i}: batched vs alone differ by {d:e} (> {TOL:e})");
     }
     // Another composition and order: rows 2 and 0 with row 1's image under a new seed in between.
