@@ -22,7 +22,7 @@ pub use cache::FeatureCache;
 pub use error::{DataError, Result};
 pub use image::Image;
 pub use lerobot::{EpisodeMeta, LeRobotDataset, LeRobotWriter};
-pub use loader::{Batch, Loader, LoaderConfig, LoaderState, Source};
+pub use loader::{episode_split, Batch, Loader, LoaderConfig, LoaderState, Source};
 pub use mixture::{ActionTransform, DatasetEntry, MixMode, Mixture, MixtureConfig};
 pub use norm::{FeatureStats, NormMode, NormStats, StreamingStats};
 pub use sample::{build_sample, Sample, SampleSpec};

@@ -22,6 +22,7 @@ use crate::norm::{FeatureStats, NormStats};
 use crate::sample::{build_sample, SampleSpec};
 
 /// One dataset of the mix, opened.
+#[derive(Clone)]
 pub struct Source {
     pub name: String,
     pub dataset: Arc<LeRobotDataset>,
@@ -32,6 +33,8 @@ pub struct Source {
     pub stats: Option<FeatureStats>,
     /// Future-frame features from a frozen encoder (then future frames are not decoded).
     pub cache: Option<Arc<FeatureCache>>,
+    /// Global frame indices this source draws from (None: every frame): a train / held-out episode split.
+    pub frames: Option<Arc<Vec<usize>>>,
     /// Also serve the current frame's cached features (`Batch::image_features`) instead of decoding it:
     /// for a VLM whose frozen vision tower is the cached encoder. Needs `cache`.
     pub cache_current: bool,
@@ -120,7 +123,10 @@ impl Shared {
             let si = self.pick(&mut rng);
             let src = &self.sources[si];
             let ds = &src.dataset;
-            let g = rng.gen_range(0..ds.num_frames());
+            let g = match &src.frames {
+                Some(f) => f[rng.gen_range(0..f.len())],
+                None => rng.gen_range(0..ds.num_frames()),
+            };
             let ep = ds.episodes().partition_point(|e| e.to <= g);
             let t = g - ds.episode(ep).from;
             let mut spec = src.spec.clone();
@@ -205,6 +211,18 @@ impl Shared {
     }
 }
 
+/// Global frame indices of the episodes on one side of a deterministic split: episode `e` is held out when
+/// `e % every == every - 1` (every `every`-th episode, so each task of an episode-ordered dataset keeps some).
+pub fn episode_split(ds: &LeRobotDataset, every: usize, held_out: bool) -> Vec<usize> {
+    (0..ds.num_episodes())
+        .filter(|&e| if every <= 1 { !held_out } else { (e % every == every - 1) == held_out })
+        .flat_map(|e| {
+            let ep = ds.episode(e);
+            ep.from..ep.to
+        })
+        .collect()
+}
+
 /// The multi-threaded, deterministic, resumable batch loader.
 pub struct Loader {
     shared: Arc<Shared>,
@@ -279,6 +297,7 @@ impl Loader {
                 transform: d.action_transform.clone(),
                 stats,
                 cache: None,
+                frames: None,
                 cache_current: false,
             });
         }

@@ -32,6 +32,10 @@ pub struct LerobotConfig {
     /// step). Inference still encodes the live frame with the tower. No image augmentation then.
     #[serde(default)]
     pub cache_current_frame: bool,
+    /// Hold out every N-th episode of each dataset (N ≥ 2) for evaluation (held-out flow loss and the
+    /// per-query condition cosine every `run.eval_every` steps); 0 trains on every episode.
+    #[serde(default)]
+    pub held_out_every: usize,
 }
 
 /// The normalisation a checkpoint carries, so inference can un-normalise (`norm_stats.json`).
@@ -54,6 +58,8 @@ pub struct LerobotSource {
     loader: Loader,
     batches: u64,
     batch_size: usize,
+    /// The held-out episodes' sources (and their probabilities), when `held_out_every` splits the data.
+    held: Option<(Vec<wog_data::Source>, Vec<f64>, LoaderConfig)>,
 }
 
 fn derr(e: wog_data::DataError) -> TrainError {
@@ -103,9 +109,38 @@ impl LerobotSource {
                         .into(),
                 )
             })?;
-            loader = attach_cache(loader, enc, hash, cfg.cache_current_frame, lc)?;
+            loader = attach_cache(loader, enc, hash, cfg.cache_current_frame, lc.clone())?;
         }
-        Ok(Self { loader, batches: 0, batch_size })
+        let mut held = None;
+        if cfg.held_out_every > 0 {
+            if cfg.held_out_every < 2 {
+                return Err(TrainError::Config("data.held_out_every: give 0 (no split) or N ≥ 2".into()));
+            }
+            let split = |held_out: bool| -> Result<Vec<wog_data::Source>> {
+                loader
+                    .sources()
+                    .iter()
+                    .map(|s| {
+                        let f = wog_data::episode_split(&s.dataset, cfg.held_out_every, held_out);
+                        if f.is_empty() {
+                            return Err(TrainError::Config(format!(
+                                "data.held_out_every = {}: dataset {} has only {} episodes",
+                                cfg.held_out_every,
+                                s.name,
+                                s.dataset.num_episodes()
+                            )));
+                        }
+                        Ok(wog_data::Source { frames: Some(Arc::new(f)), ..s.clone() })
+                    })
+                    .collect()
+            };
+            let (train, held_out) = (split(false)?, split(true)?);
+            let probs = loader.probs().to_vec();
+            held = Some((held_out, probs.clone(), lc.clone()));
+            drop(loader);
+            loader = Loader::new(train, probs, lc).map_err(derr)?;
+        }
+        Ok(Self { loader, batches: 0, batch_size, held })
     }
 }
 
@@ -125,16 +160,7 @@ fn attach_cache(loader: Loader, encoder: &str, hash: &str, current: bool, lc: Lo
                 s.dataset.root().display()
             ))
         })?;
-        sources.push(wog_data::Source {
-            name: s.name.clone(),
-            dataset: s.dataset.clone(),
-            spec: s.spec.clone(),
-            has_actions: s.has_actions,
-            transform: s.transform.clone(),
-            stats: s.stats.clone(),
-            cache: Some(Arc::new(cache)),
-            cache_current: current,
-        });
+        sources.push(wog_data::Source { cache: Some(Arc::new(cache)), cache_current: current, ..s.clone() });
     }
     drop(loader);
     Loader::new(sources, probs, lc).map_err(derr)
@@ -189,7 +215,9 @@ impl BatchSource for LerobotSource {
     }
 
     fn held_out(&self) -> Option<Box<dyn BatchSource>> {
-        None
+        let (sources, probs, lc) = self.held.as_ref()?;
+        let loader = Loader::new(sources.clone(), probs.clone(), lc.clone()).ok()?;
+        Some(Box::new(Self { loader, batches: 0, batch_size: self.batch_size, held: None }))
     }
 
     fn norm_stats_json(&self) -> Option<String> {

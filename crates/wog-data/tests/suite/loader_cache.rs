@@ -17,6 +17,7 @@ fn source(ds: Arc<LeRobotDataset>, cache: Option<Arc<FeatureCache>>) -> Source {
         transform: ActionTransform::Identity,
         stats,
         cache,
+        frames: None,
         cache_current: false,
     }
 }
@@ -108,6 +109,19 @@ fn feature_cache_is_used_and_rebuilt_when_stale() {
     for (a, w) in b.future_features[..6].iter().zip(&want) {
         assert!((a - w).abs() <= w.abs() * 1e-3 + 1e-3, "f16 cache {a} vs {w}");
     }
+    // The current frame can come from the cache too: nothing is decoded, its features are frame t's.
+    let cfg = LoaderConfig { batch_size: 3, workers: 1, seed: 1, ..Default::default() };
+    let cur = Source { cache_current: true, ..source(ds.clone(), Some(cache.clone())) };
+    let mut lc = Loader::new(vec![cur], vec![1.0], cfg).unwrap();
+    let bc = lc.next_batch().unwrap();
+    assert!(bc.images.is_empty() && bc.future.is_empty() && (bc.height, bc.width) == (0, 0));
+    assert_eq!(bc.image_features.len(), 3 * 6);
+    let (ep, t) = bc.positions[1];
+    let want = encoder(&[picture(ep, t)]).unwrap();
+    for (a, w) in bc.image_features[6..12].iter().zip(&want) {
+        assert!((a - w).abs() <= w.abs() * 1e-3 + 1e-3, "current-frame feature {a} vs {w}");
+    }
+    drop(lc);
     // Another dataset version (one more episode written over it): stale, then rebuilt.
     drop(l);
     drop(cache);
@@ -122,4 +136,26 @@ fn feature_cache_is_used_and_rebuilt_when_stale() {
             .unwrap();
     assert!(built);
     assert_eq!(c2.meta.frames, 19);
+}
+
+#[test]
+fn episode_split_is_disjoint_and_the_loader_keeps_to_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write(&root, &[5, 6, 7, 8, 9], wog_data::lerobot::ImageStorage::Png);
+    let ds = Arc::new(LeRobotDataset::open(&root).unwrap());
+    let train = wog_data::episode_split(&ds, 2, false);
+    let held = wog_data::episode_split(&ds, 2, true);
+    assert_eq!(train.len() + held.len(), ds.num_frames());
+    assert!(train.iter().all(|g| !held.contains(g)));
+    // Episodes 1 and 3 (every 2nd) are held out: 6 + 8 frames.
+    assert_eq!(held.len(), 14);
+    let cfg = LoaderConfig { batch_size: 8, workers: 1, seed: 5, ..Default::default() };
+    let src = Source { frames: Some(Arc::new(held)), ..source(ds.clone(), None) };
+    let mut l = Loader::new(vec![src], vec![1.0], cfg).unwrap();
+    for _ in 0..4 {
+        for (ep, _) in l.next_batch().unwrap().positions {
+            assert!(ep == 1 || ep == 3, "drew episode {ep} outside the held-out split");
+        }
+    }
 }
