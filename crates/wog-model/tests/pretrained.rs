@@ -49,6 +49,11 @@ fn max_err(a: &Tensor, b: &Tensor) -> f64 {
     (a - b).abs().max().double_value(&[])
 }
 
+/// Allocated parameters under `vlm.`.
+fn vlm_params(p: &Policy) -> u64 {
+    p.vs.variables().iter().filter(|(n, _)| n.starts_with("vlm.")).map(|(_, t)| t.numel() as u64).sum()
+}
+
 #[test]
 fn openvla_checkpoint_builds_the_whole_vlm_as_the_reference() {
     let cfg = tiny_with_vlm(&openvla_vlm("fused-gelu-mlp"));
@@ -57,6 +62,7 @@ fn openvla_checkpoint_builds_the_whole_vlm_as_the_reference() {
     let get = |n: &str| io.get(n).unwrap_or_else(|e| panic!("io.safetensors {n}: {e}"));
     assert_eq!(p.vlm.lm_cfg.hidden_size, 32);
     assert_eq!(p.vlm.lm_cfg.rope_theta, 50000.0, "text_config.rope_parameters.rope_theta");
+    assert_eq!(wog_model::policy::count_params(&cfg).unwrap().vlm(), vlm_params(&p), "`wog params` of this config");
     // The cognition token is wog's (not in OpenVLA's file): the reference used a fixed one.
     let vars = p.vs.variables();
     let mut cog = vars["vlm.cognition_token"].shallow_clone();
@@ -117,6 +123,7 @@ fn smollm2_gguf_policy_matches_the_standalone_lm_and_trains_one_step() {
     let lm = wog_lm::load_gguf(&gguf, Device::Cpu, Kind::Float).unwrap();
     assert_eq!(p.vlm.lm_cfg, lm.config);
     assert_eq!(p.vlm.lm_cfg.hidden_size, 576);
+    assert_eq!(wog_model::policy::count_params(&cfg).unwrap().vlm(), vlm_params(&p), "`wog params` of smollm2.toml");
     // The policy's prompt is the GGUF tokenizer's encoding of the template (SmolLM2 adds no BOS).
     let tok = lm.tokenizer.as_ref().expect("SmolLM2's GGUF has a tokenizer");
     let text = "What action should the robot take to pick up the red block?";
@@ -147,25 +154,24 @@ fn smollm2_gguf_policy_matches_the_standalone_lm_and_trains_one_step() {
         has_actions: Tensor::ones([2], o),
         future: Some(FutureInput::Frames(Tensor::rand([2, 4, 3, s, s], o))),
     };
-    let obj = Objective::stage1();
+    // Stage II: the condition loss reaches SmolLM2 through its last hidden states on the first step (the
+    // flow loss would not: the DiT's final layer starts at zero, adaLN-Zero).
+    let obj = Objective::stage2();
     p.apply_objective(&obj);
     let params: Vec<Tensor> = p.vs.trainable_variables();
     let mut opt = common::Adam::new(params, 1e-4);
-    let l0 = p.loss(&batch, &obj).unwrap().total;
-    let v0 = l0.double_value(&[]);
-    assert!(v0.is_finite(), "loss {v0}");
+    let out = p.loss(&batch, &obj).unwrap();
+    let v0 = out.total.double_value(&[]);
+    assert!(v0.is_finite() && out.condition.is_some(), "loss {v0}");
     opt.zero_grad();
-    l0.backward();
-    opt.step();
-    // The DiT's final layer starts at zero (adaLN-Zero), so the VLM gets its first gradient on the second step.
-    let l1 = p.loss(&batch, &obj).unwrap().total;
-    let v1 = l1.double_value(&[]);
-    assert!(v1.is_finite() && v1 != v0, "loss after one step: {v0} -> {v1}");
-    opt.zero_grad();
-    l1.backward();
+    out.total.backward();
     let vars = p.vs.variables();
-    let g = vars["vlm.language_model.model.layers.29.mlp.down_proj.weight"].grad();
+    let w = &vars["vlm.language_model.model.layers.29.mlp.down_proj.weight"];
+    let g = w.grad();
     assert!(g.defined() && g.abs().sum(Kind::Double).double_value(&[]) > 0.0, "no gradient reached SmolLM2");
+    let before = w.detach().copy();
+    opt.step();
+    assert!(max_err(&before, w) > 0.0, "the step did not move SmolLM2's weights");
 }
 
 #[test]
