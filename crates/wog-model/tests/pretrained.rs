@@ -202,3 +202,33 @@ fn hf_tokenizer_json_is_the_vlm_tokenizer() {
     assert!(e.contains("nope.json") && !e.contains('\n'), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn bad_openvla_and_gguf_files_name_the_file_and_the_tensor() {
+    // A copy of the OpenVLA fixture without one LM tensor, and one with a wrongly shaped projector.
+    let src = root().join("fixtures/vlm/openvla_tiny");
+    let f = SafetensorsFile::open(src.join("model.safetensors")).unwrap();
+    let all: Vec<(String, Tensor)> = f.names().into_iter().map(|n| (n.clone(), f.get(&n).unwrap())).collect();
+    let dir = std::env::temp_dir().join(format!("wog-model-openvla-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy(src.join("config.json"), dir.join("config.json")).unwrap();
+    let write = |drop: &str, reshape: &str| {
+        let t: Vec<(String, Tensor)> = all
+            .iter()
+            .filter(|(n, _)| n != drop)
+            .map(|(n, t)| (n.clone(), if n == reshape { t.narrow(0, 0, 1).copy() } else { t.shallow_clone() }))
+            .collect();
+        wog_nn::io::save_safetensors(dir.join("model.safetensors"), &t, Default::default()).unwrap();
+        let vlm = openvla_vlm("fused-gelu-mlp").replace(&src.display().to_string(), &dir.display().to_string());
+        Policy::new(&tiny_with_vlm(&vlm), Device::Cpu, 0).err().expect("a bad checkpoint must not load").to_string()
+    };
+    let missing = "language_model.model.layers.1.mlp.up_proj.weight";
+    let e = write(missing, "");
+    assert!(e.contains("model.safetensors") && e.contains(missing) && !e.contains('\n'), "{e}");
+    let e = write("", "projector.fc2.weight");
+    assert!(e.contains("model.safetensors") && e.contains("projector.fc2.weight") && !e.contains('\n'), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+    // A GGUF path that does not exist.
+    let e = encoders::lm_config(&LmSpec::Gguf { path: "/nonexistent/model.gguf".into() }).err().unwrap().to_string();
+    assert!(e.contains("/nonexistent/model.gguf") && !e.contains('\n'), "{e}");
+}
