@@ -130,14 +130,21 @@ pub fn build_sample(
         Some([h, w]) => img.resize(h, w),
         None => img.clone(),
     };
-    let (image, future) = if spec.decode_current || spec.decode_future {
-        let frames = ds.episode_frames(episode, &spec.image_key)?;
-        let image = if spec.decode_current { fit(&frames[t]) } else { Image { height: 0, width: 0, data: Vec::new() } };
-        let future =
-            if spec.decode_future { future_frame_idx.iter().map(|&i| fit(&frames[i])).collect() } else { Vec::new() };
-        (image, future)
+    let empty = || Image { height: 0, width: 0, data: Vec::new() };
+    let mut want = Vec::new();
+    if spec.decode_current {
+        want.push(t);
+    }
+    if spec.decode_future {
+        want.extend_from_slice(&future_frame_idx);
+    }
+    let (image, future) = if want.is_empty() {
+        (empty(), Vec::new())
     } else {
-        (Image { height: 0, width: 0, data: Vec::new() }, Vec::new())
+        let frames = ds.frames_for(episode, &spec.image_key, &want)?;
+        let mut it = frames.iter();
+        let image = if spec.decode_current { fit(it.next().expect("asked for t")) } else { empty() };
+        (image, it.map(fit).collect())
     };
     let instruction = ds.instruction(episode, t)?.to_string();
     let (actions, action_mask, action_dim) = if has_actions {

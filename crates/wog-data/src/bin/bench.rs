@@ -1,6 +1,8 @@
-//! `wog-data-bench [DATASET] [--episodes N] [--frames N]`: decoded frames/s and batches/s from a LeRobot v3
-//! dataset at 128 px, with and without the frozen-feature cache. Without DATASET, writes a synthetic h264
-//! dataset (50 episodes x 100 frames, 128x128) to /tmp/wog-data-bench first.
+//! `wog-data-bench [DATASET] [--episodes N] [--frames N] [--batches N] [--batch-size N] [--workers N]
+//! [--frame-cache-mb N] [--cache-dir DIR]`: decoded frames/s and batches/s from a LeRobot v3 dataset at 128 px,
+//! with and without the frozen-feature cache. Without DATASET, writes a synthetic h264 dataset (50 episodes x 100
+//! frames, 128x128) to /tmp/wog-data-bench first. The feature cache goes to `--cache-dir` (default
+//! /tmp/wog-data-bench-cache/<dataset folder name>), never into the dataset.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -77,6 +79,8 @@ fn main() -> wog_data::Result<()> {
     let frames = get("--frames", 100);
     let batches = get("--batches", 40);
     let bs = get("--batch-size", 32);
+    let workers = get("--workers", 2);
+    let frame_cache = get("--frame-cache-mb", 1024) << 20;
     let root = match args.first().filter(|a| !a.starts_with("--")) {
         Some(p) => PathBuf::from(p),
         None => {
@@ -126,12 +130,16 @@ fn main() -> wog_data::Result<()> {
     let spec = SampleSpec::default();
     for (label, cache_bytes, feat) in [
         ("loader, no frame cache (decode every sample)", 0usize, false),
-        ("loader, decoded-episode cache", 1usize << 30, false),
-        ("loader, feature cache for future frames", 1usize << 30, true),
+        ("loader, decoded-episode cache", frame_cache, false),
+        ("loader, feature cache for future frames", frame_cache, true),
     ] {
         let ds = Arc::new(LeRobotDataset::open_with_cache(&root, cache_bytes)?);
         let cache = if feat {
-            let dir = FeatureCache::default_dir(&ds, "toy", "bench");
+            let name = root.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+            let dir = match args.iter().position(|a| a == "--cache-dir").and_then(|i| args.get(i + 1)) {
+                Some(d) => PathBuf::from(d),
+                None => PathBuf::from("/tmp/wog-data-bench-cache").join(name),
+            };
             let t = Instant::now();
             let (c, built) =
                 FeatureCache::open_or_build(&dir, &ds, key, "toy", "bench", (16, 64), 64, &mut toy_encoder, None)?;
@@ -151,9 +159,10 @@ fn main() -> wog_data::Result<()> {
             transform: ActionTransform::Identity,
             stats,
             cache,
+            frames: None,
             cache_current: false,
         };
-        let cfg = LoaderConfig { batch_size: bs, workers: 2, prefetch: 4, seed: 0, ..Default::default() };
+        let cfg = LoaderConfig { batch_size: bs, workers, prefetch: 4, seed: 0, ..Default::default() };
         let mut l = Loader::new(vec![src], vec![1.0], cfg)?;
         let nb = if cache_bytes == 0 { batches / 4 } else { batches };
         let _ = l.next_batch()?;
@@ -162,7 +171,13 @@ fn main() -> wog_data::Result<()> {
             l.next_batch()?;
         }
         let bps = nb as f64 / t.elapsed().as_secs_f64();
-        println!("{label}: {bps:.2} batches/s ({:.0} samples/s, batch {bs})", bps * bs as f64);
+        // Frames each sample delivers decoded: the current one and, without the feature cache, the future ones.
+        let fps_per_sample = if feat { 1 } else { 1 + spec.num_future };
+        println!(
+            "{label}: {bps:.2} batches/s ({:.0} samples/s, {:.0} decoded frames/s delivered, batch {bs}, {workers} workers)",
+            bps * bs as f64,
+            bps * (bs * fps_per_sample) as f64
+        );
         rows.push((format!("{label} (batches/s, batch {bs})"), bps));
     }
     println!("\n| measurement | value |\n| --- | --- |");

@@ -239,6 +239,37 @@ impl LeRobotDataset {
         self.decode(ep, key, Some(indices))
     }
 
+    /// Frames `indices` (any order, repeats allowed) of episode `ep`, in that order: from the frame cache when
+    /// the episode is there or fits the cache (then decoded whole once), else decoded by seeking to just these
+    /// frames (a cache of 0 bytes: a sample then decodes its 5 frames, not its whole episode).
+    pub fn frames_for(&self, ep: usize, key: &str, indices: &[usize]) -> Result<Vec<Image>> {
+        let e = self.ep(ep)?;
+        let frame_bytes: usize = self.info.features.get(key).map_or(1, |f| f.shape.iter().product());
+        let (cached, fits) = {
+            let mut c = self.cache.lock().map_err(|_| input_err("frame cache poisoned"))?;
+            (c.get(&(ep, key.to_string())), c.budget > 0 && e.length * frame_bytes <= c.budget)
+        };
+        let frames = match cached {
+            Some(v) => v,
+            None if fits => self.episode_frames(ep, key)?,
+            None => {
+                let mut uniq = indices.to_vec();
+                uniq.sort_unstable();
+                uniq.dedup();
+                let got = self.frames_at(ep, key, &uniq)?;
+                return Ok(indices.iter().map(|i| got[uniq.binary_search(i).expect("in uniq")].clone()).collect());
+            }
+        };
+        indices
+            .iter()
+            .map(|&i| {
+                frames.get(i).cloned().ok_or_else(|| {
+                    input_err(format!("{}: frame {i} out of range for episode {ep}", self.root.display()))
+                })
+            })
+            .collect()
+    }
+
     /// One frame.
     pub fn frame(&self, ep: usize, idx: usize, key: &str) -> Result<Image> {
         let frames = self.episode_frames(ep, key)?;

@@ -87,3 +87,23 @@ fn human_and_umi_sources() {
     let e = build_sample(&ds, "umi", 0, 2, &spec, None, &bad, true).unwrap_err().to_string();
     assert!(e.contains("index 5"), "{e}");
 }
+
+#[test]
+fn seeking_without_a_frame_cache_gives_the_same_samples() {
+    // A 0-byte frame cache decodes just the sample's frames by seeking; a cache decodes whole episodes once.
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write(&root, &[23, 9, 17], h264());
+    let cached = LeRobotDataset::open(&root).unwrap();
+    let seek = LeRobotDataset::open_with_cache(&root, 0).unwrap();
+    let spec = SampleSpec::default();
+    let id = ActionTransform::Identity;
+    for (e, t) in [(0, 0), (0, 7), (0, 22), (1, 3), (1, 8), (2, 0), (2, 16)] {
+        let a = build_sample(&cached, "d", e, t, &spec, None, &id, true).unwrap();
+        let b = build_sample(&seek, "d", e, t, &spec, None, &id, true).unwrap();
+        assert_eq!(a.image, b.image, "episode {e} t {t}: current frame");
+        assert_eq!(a.future, b.future, "episode {e} t {t}: future frames");
+        assert_eq!(a.future_frame_idx, b.future_frame_idx);
+        assert!(a.image.mean_abs_diff(&picture(e, t)) < 3.0, "episode {e} t {t}: decoded picture");
+    }
+}
