@@ -76,11 +76,14 @@ fn openvla_checkpoint_builds_the_whole_vlm_as_the_reference() {
     let images = get("pixels01");
     let proj = p.vlm.projector.forward(&p.vlm.vision_features(&images).unwrap());
     let e = max_err(&proj, &get("projected"));
+    eprintln!("towers + projector: max abs err {e:e}");
     assert!(e <= TOL, "towers + projector: max abs err {e:e} > {TOL:e}");
     let out = p.vlm.forward(&images, &instructions, 4).unwrap();
     let e = max_err(&out.z, &get("z"));
+    eprintln!("z: max abs err {e:e}");
     assert!(e <= TOL, "z: max abs err {e:e} > {TOL:e}");
     let e = max_err(&out.tail, &get("tail"));
+    eprintln!("last-4 hidden states: max abs err {e:e}");
     assert!(e <= TOL, "last-4 hidden states: max abs err {e:e} > {TOL:e}");
     // z must depend on the loaded LM: a random cognition token moves it far beyond the tolerance.
     wog_nn::no_grad(|| cog.copy_(&(get("cognition_token") + 0.5)));
