@@ -40,6 +40,8 @@ struct Bucket {
 pub struct GradBucketer {
     params: Vec<Tensor>,
     buckets: Vec<Bucket>,
+    /// Parameters already warned about (once each, not every step).
+    warned: Vec<bool>,
 }
 
 impl GradBucketer {
@@ -74,7 +76,8 @@ impl GradBucketer {
                 buckets.push(Self::make_bucket(&params, members, k, d));
             }
         }
-        Ok(Self { params, buckets })
+        let warned = vec![false; params.len()];
+        Ok(Self { params, buckets, warned })
     }
 
     fn make_bucket(params: &[Tensor], members: Vec<usize>, kind: Kind, dev: Device) -> Bucket {
@@ -116,10 +119,10 @@ impl GradBucketer {
             for (i, mut g, off, n) in grads {
                 if g.defined() {
                     g.copy_(&bucket.buffer.narrow(0, off, n).view_as(&g));
-                } else {
+                } else if !std::mem::replace(&mut self.warned[i], true) {
                     tracing::warn!(
                         param = i,
-                        "parameter has no .grad() on this rank: its averaged gradient is dropped"
+                        "parameter has no .grad() on this rank: its averaged gradient is dropped (warned once)"
                     );
                 }
             }

@@ -12,8 +12,11 @@ use wog_nn::layers::{Activation, LayerNorm, Mlp};
 use wog_nn::{Device, Kind, Tensor, VarStore};
 
 const MIB: usize = 1 << 20;
-/// Bytes of the ~20M-parameter CPU preset's f32 gradients.
+/// A ~20M-parameter CPU-sized policy's f32 gradients (no such preset exists yet; issue 7 defines it).
 const PRESET_PARAMS: usize = 20_000_000;
+/// The tiny preset's trainable parameters (`wog params --model configs/models/tiny.toml`): the gradient
+/// buffer `wog train` all-reduces per step on the CPU preset that exists today.
+const TINY_PARAMS: usize = 626_178;
 const GLOBAL_BATCH: i64 = 64;
 const DIM: i64 = 256;
 const HIDDEN: i64 = 1024;
@@ -101,10 +104,11 @@ fn worker() -> Res<()> {
     let mut lines = Vec::new();
     if pg.world_size() > 1 {
         for (label, bytes, iters) in [
+            ("tiny preset's trainable params, 626,178 f32 (2.39 MiB)", TINY_PARAMS * 4, 30),
             ("1 MiB", MIB, 30),
             ("16 MiB", 16 * MIB, 10),
             ("64 MiB", 64 * MIB, 6),
-            ("CPU preset, 20M f32 params (76.3 MiB)", PRESET_PARAMS * 4, 6),
+            ("20M f32 params, a CPU-sized policy (76.3 MiB)", PRESET_PARAMS * 4, 6),
         ] {
             let t = bench_all_reduce(&pg, bytes, iters)?;
             let algbw = bytes as f64 / t / 1e9;
