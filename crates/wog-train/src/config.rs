@@ -104,6 +104,16 @@ pub struct BatchConfig {
     /// Micro-batches per optimizer step (global batch = size × accumulation × world size).
     #[serde(default = "one")]
     pub accumulation: usize,
+    /// Data-parallel runs: shard the AdamW state across ranks (ZeRO stage 1); checkpoints hold the full state.
+    #[serde(default)]
+    pub zero1: bool,
+    /// Data-parallel runs: gradients are all-reduced in buckets of about this many MB.
+    #[serde(default = "bucket_mb")]
+    pub bucket_mb: f64,
+}
+
+fn bucket_mb() -> f64 {
+    25.0
 }
 
 /// EMA of the action head's parameters.

@@ -79,6 +79,18 @@ pub trait BatchSource: Send {
     fn next_batch(&mut self, size: usize) -> Result<HostBatch>;
     fn position(&self) -> u64;
     fn seek(&mut self, position: u64) -> Result<()>;
+    /// Rank `rank` of `world`'s rows of the next global batch of `size × world` samples, rows
+    /// `[rank·size, (rank+1)·size)`; `position` advances by `size × world` (it counts global samples, so
+    /// one `seek` restores every rank). The ranks' shards are disjoint and their union, in rank order, is
+    /// `next_batch(size × world)`. This default draws the whole global batch and keeps its rows (right for
+    /// any deterministic source, at `world` times the data work); a source whose samples are a pure
+    /// function of their index overrides it to make only its own.
+    fn next_shard(&mut self, size: usize, rank: usize, world: usize) -> Result<HostBatch> {
+        if world <= 1 {
+            return self.next_batch(size);
+        }
+        Ok(self.next_batch(size * world)?.rows(rank * size, size))
+    }
     /// Names of the datasets, indexed by `HostBatch::dataset`.
     fn dataset_names(&self) -> Vec<String>;
     /// A source over held-out samples (for evaluation), if the data has a split.

@@ -3,6 +3,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod dist;
 pub mod lerobot;
 pub mod metrics;
 pub mod optim;
@@ -20,6 +21,8 @@ pub enum TrainError {
     Checkpoint(String),
     #[error("data: {0}")]
     Data(String),
+    #[error("distributed: {0}")]
+    Dist(String),
     #[error("diverged: {0}")]
     Diverged(String),
     #[error("io: {0}")]

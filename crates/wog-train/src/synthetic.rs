@@ -170,6 +170,15 @@ impl BatchSource for SyntheticSource {
         Ok(())
     }
 
+    /// Draws only this rank's samples: sample `i` is a pure function of (seed, i).
+    fn next_shard(&mut self, size: usize, rank: usize, world: usize) -> Result<HostBatch> {
+        let end = self.pos + (size * world.max(1)) as u64;
+        self.pos += (rank * size) as u64;
+        let b = self.next_batch(size);
+        self.pos = end;
+        b
+    }
+
     fn dataset_names(&self) -> Vec<String> {
         vec!["synthetic".into(), "synthetic-no-actions".into()]
     }

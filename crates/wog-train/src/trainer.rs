@@ -4,8 +4,8 @@
 use crate::checkpoint::{self, Checkpoint, CheckpointData, RunState};
 use crate::config::TrainConfig;
 use crate::data::{check_fits, open_source, BatchSource};
+use crate::dist::{micro_seed, DataParallel, Optimizer};
 use crate::metrics::Metrics;
-use crate::optim::AdamW;
 use crate::{Result, TrainError};
 use serde_json::json;
 use std::path::{Path, PathBuf};
@@ -27,7 +27,9 @@ pub struct Trainer {
     pub cfg: TrainConfig,
     pub model_cfg: PolicyConfig,
     pub policy: Policy,
-    optim: AdamW,
+    optim: Optimizer,
+    /// This rank's place in the data-parallel group (one no-op rank when not launched distributed).
+    pub dp: DataParallel,
     source: Box<dyn BatchSource>,
     ema: Option<Vec<(String, Tensor)>>,
     step: u64,
@@ -56,7 +58,8 @@ impl Trainer {
     /// Everything that can be wrong with a run is found here, before the first step.
     pub fn new(cfg: TrainConfig, resume: bool) -> Result<Self> {
         let model_cfg = cfg.policy_config()?;
-        let device = wog_nn::parse_device(&cfg.run.device)?;
+        let dp = DataParallel::from_env(cfg.batch.bucket_mb)?;
+        let device = dp.device(wog_nn::parse_device(&cfg.run.device)?)?;
         if cfg.run.threads > 0 {
             wog_nn::set_num_threads(cfg.run.threads);
         }
@@ -83,11 +86,15 @@ impl Trainer {
         let params: Vec<(String, Tensor)> =
             wog_nn::io::named_variables(&policy.vs).into_iter().filter(|(_, t)| t.requires_grad()).collect();
         tracing::info!("{} parameters, {trainable} trainable tensors", policy.num_params());
-        let optim = AdamW::new(&cfg.optim, params);
+        let mut dp = dp;
+        dp.prepare(&params)?;
+        let optim = Optimizer::new(&cfg.optim, params, &dp, cfg.batch.zero1);
         let key = policy.frozen.cache_key();
+        // A source's batch is the global micro-batch; each rank takes its shard of it (`next_shard`).
+        let global = cfg.batch.size * dp.world();
         let mut source =
-            open_source(&cfg.data, cfg.run.seed, cfg.batch.size, key.as_ref().map(|(a, b)| (a.as_str(), b.as_str())))?;
-        let probe = source.next_batch(cfg.batch.size)?;
+            open_source(&cfg.data, cfg.run.seed, global, key.as_ref().map(|(a, b)| (a.as_str(), b.as_str())))?;
+        let probe = source.next_shard(cfg.batch.size, dp.rank(), dp.world())?;
         check_fits(&probe, &model_cfg)?;
         if cfg.objective.needs_future() && probe.future_frames.is_none() && probe.future_features.is_none() {
             return Err(TrainError::Config(
@@ -98,10 +105,11 @@ impl Trainer {
         let ema = cfg.ema.as_ref().map(|_| {
             wog_nn::params::snapshot(&policy.vs).into_iter().filter(|(n, _)| n.starts_with("head.")).collect()
         });
-        let mut t = Self { cfg, model_cfg, policy, optim, source, ema, step: 0, resumed_from: None };
+        let mut t = Self { cfg, model_cfg, policy, optim, dp, source, ema, step: 0, resumed_from: None };
         if resume {
             t.resume()?;
         }
+        t.dp.sync_parameters(&wog_nn::io::named_variables(&t.policy.vs))?;
         Ok(t)
     }
 
@@ -139,14 +147,20 @@ impl Trainer {
 
     /// Runs to `run.steps` (or `run.stop_after` steps of this process), checkpointing as configured.
     pub fn run(&mut self) -> Result<RunSummary> {
-        std::fs::create_dir_all(&self.cfg.run.out_dir)
-            .map_err(|e| TrainError::Io(format!("{}: {e}", self.cfg.run.out_dir.display())))?;
-        wog_nn::io::write_atomic(
-            &self.cfg.run.out_dir.join("config.resolved.toml"),
-            self.cfg.resolved_toml()?.as_bytes(),
-        )?;
         let total = self.cfg.run.steps as u64;
-        let mut metrics = Metrics::open(&self.cfg.run.out_dir, total, self.step, self.resumed_from)?;
+        let main = self.dp.is_main();
+        if main {
+            std::fs::create_dir_all(&self.cfg.run.out_dir)
+                .map_err(|e| TrainError::Io(format!("{}: {e}", self.cfg.run.out_dir.display())))?;
+            wog_nn::io::write_atomic(
+                &self.cfg.run.out_dir.join("config.resolved.toml"),
+                self.cfg.resolved_toml()?.as_bytes(),
+            )?;
+        }
+        // Rank 0 alone writes metrics (the others' Metrics is None).
+        let mut metrics =
+            if main { Some(Metrics::open(&self.cfg.run.out_dir, total, self.step, self.resumed_from)?) } else { None };
+        let metrics_path = self.cfg.run.out_dir.join("metrics.jsonl");
         let names = self.source.dataset_names();
         let mut losses = Vec::new();
         let stop_at = self.cfg.run.stop_after.map(|n| (self.step + n as u64).min(total)).unwrap_or(total);
@@ -154,14 +168,16 @@ impl Trainer {
         let kind = wog_nn::parse_kind(&self.cfg.run.dtype)?;
         while self.step < stop_at {
             let t0 = Instant::now();
-            wog_nn::manual_seed(step_seed(self.cfg.run.seed, self.step));
+            let base_seed = step_seed(self.cfg.run.seed, self.step);
             let accum = self.cfg.batch.accumulation;
             let (mut l_tot, mut l_flow, mut l_cond) = (0.0, 0.0, None::<f64>);
             let (mut data_s, mut fwd_s, mut bwd_s) = (0.0, 0.0, 0.0);
             let mut share = vec![0usize; names.len().max(1)];
-            for _ in 0..accum {
+            for m in 0..accum {
+                // The RNG of global micro-batch j (flow noise, τ) is the same whichever rank draws it.
+                wog_nn::manual_seed(micro_seed(base_seed, self.dp.micro_index(m)));
                 let td = Instant::now();
-                let hb = self.source.next_batch(self.cfg.batch.size)?;
+                let hb = self.source.next_shard(self.cfg.batch.size, self.dp.rank(), self.dp.world())?;
                 for &d in &hb.dataset {
                     if d < share.len() {
                         share[d] += 1;
@@ -184,6 +200,19 @@ impl Trainer {
                     *l_cond.get_or_insert(0.0) += f64::try_from(c).unwrap_or(f64::NAN) / accum as f64;
                 }
             }
+            let tr = Instant::now();
+            self.dp.reduce_gradients(self.step)?;
+            let reduce_s = tr.elapsed().as_secs_f64();
+            if self.dp.world() > 1 {
+                // Logged losses are averages over the ranks, dataset shares counts over the global batch.
+                let w = self.dp.world() as f64;
+                let mut v = vec![l_tot / w, l_flow / w, l_cond.unwrap_or(0.0) / w];
+                v.extend(share.iter().map(|&c| c as f64));
+                self.dp.sum(&mut v, self.step)?;
+                (l_tot, l_flow) = (v[0], v[1]);
+                l_cond = l_cond.map(|_| v[2]);
+                share.iter_mut().zip(&v[3..]).for_each(|(c, x)| *c = x.round() as usize);
+            }
             if !l_tot.is_finite() {
                 return Err(TrainError::Diverged(format!(
                     "step {}: loss is {l_tot}; lower optim.lr or check the data",
@@ -192,39 +221,46 @@ impl Trainer {
             }
             let to = Instant::now();
             let lr = self.cfg.optim.lr_at(self.step as usize, total as usize);
-            let gnorm = self.optim.step(lr);
+            let gnorm = self.optim.step(&self.dp, lr)?;
             self.optim.zero_grad();
             self.update_ema();
             let opt_s = to.elapsed().as_secs_f64();
             self.step += 1;
             losses.push(l_tot);
             let dt = t0.elapsed().as_secs_f64();
-            let samples = (self.cfg.batch.size * accum) as f64;
-            if self.step % self.cfg.run.log_every.max(1) as u64 == 0 || self.step == stop_at {
+            let samples = (self.cfg.batch.size * accum * self.dp.world()) as f64;
+            let log_now = self.step % self.cfg.run.log_every.max(1) as u64 == 0 || self.step == stop_at;
+            if let (true, Some(metrics)) = (log_now, metrics.as_mut()) {
                 let shares: serde_json::Map<String, serde_json::Value> =
                     names.iter().zip(&share).map(|(n, &c)| (n.clone(), json!(c as f64 / samples))).collect();
                 metrics.log(&json!({
                     "step": self.step, "loss": l_tot, "flow": l_flow, "condition": l_cond, "lr": lr,
                     "grad_norm": gnorm, "samples_per_s": samples / dt, "step_s": dt,
                     "data_s": data_s, "forward_s": fwd_s, "backward_s": bwd_s, "optim_s": opt_s, "dataset_share": shares,
+                    "all_reduce_s": reduce_s, "world_size": self.dp.world(),
                 }))?;
             }
-            metrics.bar.set_position(self.step);
-            metrics.bar.set_message(format!("loss {l_tot:.4} lr {lr:.2e}"));
-            if self.cfg.run.eval_every > 0 && self.step % self.cfg.run.eval_every as u64 == 0 {
-                let ev = self.evaluate()?;
-                metrics.log(&json!({ "step": self.step, "eval": ev }))?;
+            if let Some(metrics) = metrics.as_mut() {
+                metrics.bar.set_position(self.step);
+                metrics.bar.set_message(format!("loss {l_tot:.4} lr {lr:.2e}"));
+                if self.cfg.run.eval_every > 0 && self.step % self.cfg.run.eval_every as u64 == 0 {
+                    let ev = self.evaluate()?;
+                    metrics.log(&json!({ "step": self.step, "eval": ev }))?;
+                }
             }
             if self.cfg.run.save_every > 0 && self.step % self.cfg.run.save_every as u64 == 0 {
                 last_ckpt = Some(self.save()?);
             }
         }
-        metrics.bar.finish_and_clear();
+        if let Some(m) = &metrics {
+            m.bar.finish_and_clear();
+        }
         let ckpt = match last_ckpt {
             Some(p) if self.step % self.cfg.run.save_every.max(1) as u64 == 0 => p,
             _ => self.save()?,
         };
-        Ok(RunSummary { steps_done: self.step, checkpoint: ckpt, metrics: metrics.path().to_path_buf(), losses })
+        self.dp.barrier("end of run")?;
+        Ok(RunSummary { steps_done: self.step, checkpoint: ckpt, metrics: metrics_path, losses })
     }
 
     fn update_ema(&mut self) {
@@ -261,14 +297,19 @@ impl Trainer {
         Ok(json!({ "flow_from_z": flow / n, "condition_cos_mean": mean, "condition_cos_per_query": per_query }))
     }
 
-    /// Writes a checkpoint of the current state.
+    /// Writes a checkpoint of the current state (rank 0 writes; under ZeRO-1 every rank must call it, as
+    /// the optimizer state is gathered). Returns the checkpoint's folder on every rank.
     pub fn save(&self) -> Result<PathBuf> {
+        let optimizer = self.optim.state_tensors(&self.dp)?;
+        if !self.dp.is_main() {
+            return Ok(self.ckpt_root().join(format!("step-{:08}", self.step)));
+        }
         let resolved = self.cfg.resolved_toml()?;
         let policy_toml = toml::to_string_pretty(&self.model_cfg).map_err(|e| TrainError::Config(e.to_string()))?;
         let stats = self.source.norm_stats_json();
         let data = CheckpointData {
             model: wog_nn::io::named_variables(&self.policy.vs),
-            optimizer: self.optim.state_tensors(),
+            optimizer,
             ema: self.ema.as_deref(),
             resolved_config: &resolved,
             policy_config: &policy_toml,
@@ -277,7 +318,7 @@ impl Trainer {
                 step: self.step,
                 data_position: self.source.position(),
                 seed: self.cfg.run.seed,
-                optimizer_step: self.optim.step,
+                optimizer_step: self.optim.step_count(),
             },
         };
         checkpoint::save(&self.ckpt_root(), &data, self.cfg.run.keep_last)
