@@ -60,7 +60,8 @@ impl AutocastGuard {
         let (dt, st) = (device_type(device)?, scalar_type(kind)?);
         // SAFETY: plain setters/getters of libtorch's thread-local autocast state.
         unsafe {
-            let g = Self { device: dt, prev_enabled: at_is_autocast_enabled(dt), prev_dtype: at_get_autocast_dtype(dt) };
+            let g =
+                Self { device: dt, prev_enabled: at_is_autocast_enabled(dt), prev_dtype: at_get_autocast_dtype(dt) };
             at_set_autocast_dtype(dt, st);
             at_set_autocast_enabled(dt, true);
             at_increment_nesting();

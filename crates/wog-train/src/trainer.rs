@@ -54,10 +54,19 @@ pub fn load_weights(policy: &Policy, ckpt: &Checkpoint, strict: bool) -> Result<
     Ok(report.loaded)
 }
 
+/// The compute dtype of `run.dtype`: f32, or bf16 by autocast (f32 master weights either way).
+pub fn compute_kind(dtype: &str) -> Result<Kind> {
+    match wog_nn::parse_kind(dtype) {
+        Ok(k @ (Kind::Float | Kind::BFloat16)) => Ok(k),
+        _ => Err(TrainError::Config(format!("run.dtype: got `{dtype}`, expected f32 or bf16"))),
+    }
+}
+
 impl Trainer {
     /// Everything that can be wrong with a run is found here, before the first step.
     pub fn new(cfg: TrainConfig, resume: bool) -> Result<Self> {
         let model_cfg = cfg.policy_config()?;
+        compute_kind(&cfg.run.dtype)?;
         let dp = DataParallel::from_env(cfg.batch.bucket_mb)?;
         let device = dp.device(wog_nn::parse_device(&cfg.run.device)?)?;
         if cfg.run.threads > 0 {
@@ -165,7 +174,7 @@ impl Trainer {
         let mut losses = Vec::new();
         let stop_at = self.cfg.run.stop_after.map(|n| (self.step + n as u64).min(total)).unwrap_or(total);
         let mut last_ckpt = None;
-        let kind = wog_nn::parse_kind(&self.cfg.run.dtype)?;
+        let kind = compute_kind(&self.cfg.run.dtype)?;
         while self.step < stop_at {
             let t0 = Instant::now();
             let base_seed = step_seed(self.cfg.run.seed, self.step);
@@ -183,13 +192,15 @@ impl Trainer {
                         share[d] += 1;
                     }
                 }
-                let mut batch = hb.to_policy_batch(self.policy.device());
-                if kind != Kind::Float {
-                    batch.images = batch.images.to_kind(kind);
-                }
+                let batch = hb.to_policy_batch(self.policy.device());
                 data_s += td.elapsed().as_secs_f64();
                 let tf = Instant::now();
-                let out = self.policy.loss(&batch, &self.cfg.objective)?;
+                // bf16: autocast computes the matmul-type ops in bf16 from the f32 master weights (the
+                // optimizer, its state and the gradients stay f32); losses and norms stay f32.
+                let device = self.policy.device();
+                let out = wog_nn::autocast::with_autocast(device, kind, || {
+                    self.policy.loss(&batch, &self.cfg.objective)
+                })??;
                 fwd_s += tf.elapsed().as_secs_f64();
                 let tb = Instant::now();
                 (&out.total / accum as f64).backward();
