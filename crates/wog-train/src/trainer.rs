@@ -254,8 +254,11 @@ impl Trainer {
             if let Some(metrics) = metrics.as_mut() {
                 metrics.bar.set_position(self.step);
                 metrics.bar.set_message(format!("loss {l_tot:.4} lr {lr:.2e}"));
-                if self.cfg.run.eval_every > 0 && self.step % self.cfg.run.eval_every as u64 == 0 {
-                    let ev = self.evaluate()?;
+            }
+            if self.cfg.run.eval_every > 0 && self.step % self.cfg.run.eval_every as u64 == 0 {
+                // Every rank evaluates its shard of the held-out batches (averaged over ranks); rank 0 logs.
+                let ev = self.evaluate()?;
+                if let Some(metrics) = metrics.as_mut() {
                     metrics.log(&json!({ "step": self.step, "eval": ev }))?;
                 }
             }
@@ -283,14 +286,16 @@ impl Trainer {
         }
     }
 
-    /// Held-out losses and the per-query cosine between predicted and target O^c.
+    /// Held-out losses and the per-query cosine between predicted and target O^c. Data-parallel: every
+    /// rank must call it; each evaluates its shard of the held-out batches and the results are averaged.
     pub fn evaluate(&mut self) -> Result<serde_json::Value> {
         let Some(mut held) = self.source.held_out() else { return Ok(json!(null)) };
         let _g = wog_nn::no_grad_guard();
         wog_nn::manual_seed(step_seed(self.cfg.run.seed, u64::MAX));
         let (mut flow, mut cos, mut n) = (0.0, None::<Tensor>, 0.0);
         for _ in 0..self.cfg.run.eval_batches.max(1) {
-            let batch = held.next_batch(self.cfg.batch.size)?.to_policy_batch(self.policy.device());
+            let hb = held.next_shard(self.cfg.batch.size, self.dp.rank(), self.dp.world())?;
+            let batch = hb.to_policy_batch(self.policy.device());
             let out = self.policy.loss(&batch, &wog_model::Objective::vanilla())?;
             flow += f64::try_from(&out.flow).unwrap_or(f64::NAN);
             if batch.future.is_some() {
@@ -301,6 +306,16 @@ impl Trainer {
                 });
             }
             n += 1.0;
+        }
+        if self.dp.world() > 1 {
+            let w = self.dp.world() as f64;
+            let mut v = vec![flow / w];
+            if let Some(c) = &cos {
+                v.extend(Vec::<f64>::try_from(&(c.to_kind(Kind::Double) / w)).map_err(wog_nn::NnError::from)?);
+            }
+            self.dp.sum(&mut v, self.step)?;
+            flow = v[0];
+            cos = cos.map(|_| Tensor::from_slice(&v[1..]));
         }
         let per_query: Option<Vec<f64>> =
             cos.map(|c| Vec::<f64>::try_from(&(c.to_kind(Kind::Double) / n)).unwrap_or_default());

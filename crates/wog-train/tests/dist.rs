@@ -104,7 +104,14 @@ fn two_ranks_batch_b_give_the_weights_of_one_rank_batch_2b() {
     let dir = tmp("dist-2b");
     // Stage II's condition loss alone (flow weight 0): the loss is a deterministic function of the samples,
     // so 1 rank x 8 and 2 ranks x 4 see exactly the same problem.
-    let common = ["run.steps=6", "run.save_every=0", "objective.condition_loss=true", "objective.flow_weight=0"];
+    let common = [
+        "run.steps=6",
+        "run.save_every=0",
+        "objective.condition_loss=true",
+        "objective.flow_weight=0",
+        "run.eval_every=3",
+        "run.eval_batches=2",
+    ];
     let one = dir.join("one");
     train(1, "vanilla", &one, &[&common[..], &["batch.size=8"]].concat(), false);
     let two = dir.join("two");
@@ -113,13 +120,25 @@ fn two_ranks_batch_b_give_the_weights_of_one_rank_batch_2b() {
     let d = max_diff(&w1, &w2);
     eprintln!("1x8 vs 2x4: max |Δw| = {d:e}");
     assert!(d <= TOL, "weights differ by {d} > {TOL}");
-    // They did train: the weights moved away from the initialisation by far more than the tolerance.
+    // Per-step losses (averaged over the ranks) agree too, and the run did train.
     let (l1, l2) = (losses(&one), losses(&two));
+    eprintln!("losses 1x8 {l1:?}\n       2x4 {l2:?}");
     assert_eq!(l1.len(), 6);
     for (a, b) in l1.iter().zip(&l2) {
         assert!((a - b).abs() <= 1e-5 * a.abs().max(1.0), "losses {l1:?} vs {l2:?}");
     }
     assert!(l1[5] < l1[0], "the condition loss should fall: {l1:?}");
+    // Held-out evaluation: each rank scores its shard of the held-out batches, averaged over the ranks, so
+    // the condition cosine (deterministic given samples and weights) is the one-rank value.
+    let evals = |run: &Path| -> Vec<f64> {
+        let rows = wog_train::metrics::read(&run.join("metrics.jsonl")).unwrap();
+        rows.iter().filter_map(|r| r["eval"]["condition_cos_mean"].as_f64()).collect()
+    };
+    let (e1, e2) = (evals(&one), evals(&two));
+    assert_eq!(e1.len(), 2, "evaluations at steps 3 and 6: {e1:?}");
+    for (a, b) in e1.iter().zip(&e2) {
+        assert!((a - b).abs() <= 1e-5, "held-out condition cosine {e1:?} vs {e2:?}");
+    }
     // Positions count global samples: both consumed 6 x 8.
     assert_eq!(state_step(&one), (6, 48));
     assert_eq!(state_step(&two), (6, 48));
