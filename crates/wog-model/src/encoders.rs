@@ -447,6 +447,49 @@ pub fn build_vlm(vs: Path, cfg: &VlmConfig) -> Result<(Vlm, VlmWeights)> {
     Ok((vlm, VlmWeights { towers: weights, lm }))
 }
 
+/// The VLM config of an OpenVLA-layout checkpoint (folder, `.safetensors` or shard index): its towers
+/// (`arch = "prismatic-hf"`), the projector kind its `projector.fc3` implies, its `language_model.*`
+/// (`source = "openvla"`), the input size of its `image_sizes`, and the `tokenizer.json` beside it when there is
+/// one (else the byte tokenizer, which needs a vocabulary of at least 259). Prompt and text length take their defaults.
+pub fn openvla_vlm_config(path: &std::path::Path) -> Result<VlmConfig> {
+    let paths = wog_vision::checkpoint::resolve(path)?;
+    let files = wog_vision::checkpoint::open_all(&paths.weights)?;
+    let v = wog_vision::checkpoint::read_json_value(&paths.config)?;
+    let size = v.get("image_sizes").and_then(|s| s.get(0)).and_then(|s| s.as_i64()).ok_or_else(|| {
+        PolicyError::Config(format!(
+            "{}: `image_sizes` missing: expected an OpenVLA config.json",
+            paths.config.display()
+        ))
+    })?;
+    let fused = wog_vision::checkpoint::has(&files, "projector.fc3.weight");
+    let p = path.display().to_string();
+    let dir = paths.config.parent().map(|d| d.to_path_buf()).unwrap_or_default();
+    let tok = dir.join("tokenizer.json");
+    let mut t = toml::Table::new();
+    t.insert("image_size".into(), size.into());
+    t.insert("projector".into(), (if fused { "fused-gelu-mlp" } else { "gelu-mlp" }).into());
+    let mut tower = toml::Table::new();
+    tower.insert("name".into(), "prismatic".into());
+    tower.insert("arch".into(), "prismatic-hf".into());
+    tower.insert("weights".into(), p.clone().into());
+    tower.insert("second_to_last".into(), true.into());
+    t.insert("vision".into(), toml::Value::Array(vec![tower.into()]));
+    let mut lm = toml::Table::new();
+    lm.insert("source".into(), "openvla".into());
+    lm.insert("path".into(), p.into());
+    t.insert("lm".into(), lm.into());
+    let mut tk = toml::Table::new();
+    if tok.is_file() {
+        tk.insert("kind".into(), "hf".into());
+        tk.insert("path".into(), tok.display().to_string().into());
+    } else {
+        tk.insert("kind".into(), "bytes".into());
+    }
+    t.insert("tokenizer".into(), tk.into());
+    serde::Deserialize::deserialize(toml::Value::Table(t))
+        .map_err(|e: toml::de::Error| PolicyError::Config(format!("{}: {}", paths.config.display(), e.message())))
+}
+
 /// Loads pretrained tower and LM weights named by the config into the policy's store.
 pub fn load_vlm_weights(vs: &VarStore, cfg: &VlmConfig, w: VlmWeights) -> Result<()> {
     for (prefix, spec) in &w.towers {

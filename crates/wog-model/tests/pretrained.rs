@@ -89,6 +89,17 @@ fn openvla_checkpoint_builds_the_whole_vlm_as_the_reference() {
     wog_nn::no_grad(|| cog.copy_(&(get("cognition_token") + 0.5)));
     let moved = max_err(&p.vlm.forward(&images, &instructions, 4).unwrap().z, &get("z"));
     assert!(moved > 100.0 * TOL, "z does not depend on the cognition token ({moved:e})");
+    // The one-call config of the same file builds the same VLM.
+    let mut cfg2 = cfg.clone();
+    cfg2.vlm = encoders::openvla_vlm_config(&root().join("fixtures/vlm/openvla_tiny/model.safetensors")).unwrap();
+    cfg2.vlm.prompt = cfg.vlm.prompt.clone();
+    cfg2.vlm.max_text_tokens = 64;
+    assert_eq!(cfg2.vlm.image_size, 32);
+    let p2 = Policy::new(&cfg2, Device::Cpu, 0).unwrap();
+    let mut cog2 = p2.vs.variables()["vlm.cognition_token"].shallow_clone();
+    wog_nn::no_grad(|| cog2.copy_(&get("cognition_token")));
+    let e = max_err(&p2.vlm.forward(&images, &instructions, 4).unwrap().z, &get("z"));
+    assert!(e <= TOL, "z through openvla_vlm_config: max abs err {e:e} > {TOL:e}");
 }
 
 #[test]
