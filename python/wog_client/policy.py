@@ -48,3 +48,28 @@ class EnsemblePolicy(_base_policy.BasePolicy):
     def reset(self) -> None:
         self._policy.reset()
         self._ens.reset()
+
+
+class SeededPolicy(_base_policy.BasePolicy):
+    """Adds `noise_seed` = seed + call index to every request, so a run's chunks are reproducible whatever other
+    clients the server batches them with and whatever order clients connect in. (Without it, `wog serve` derives
+    the seed from its server seed, the connection's accept index and the request index: see
+    `wog_serve::request_seed`.) A request that already has `noise_seed` is sent unchanged."""
+
+    def __init__(self, policy: _base_policy.BasePolicy, seed: int = 0):
+        if seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed}")
+        self._policy = policy
+        self._seed = seed
+        self._calls = 0
+
+    def infer(self, obs: Dict) -> Dict:
+        if "noise_seed" not in obs:
+            obs = {**obs, "noise_seed": (self._seed + self._calls) % (1 << 64)}
+        self._calls += 1
+        return self._policy.infer(obs)
+
+    def reset(self) -> None:
+        """Starts the seed sequence over, so an episode replays exactly."""
+        self._calls = 0
+        self._policy.reset()

@@ -60,6 +60,7 @@ impl WogBackend {
     }
 
     /// (forward passes, observations answered) so far: rows / calls is the mean fused batch size.
+    #[cfg_attr(not(test), allow(dead_code))]
     pub fn stats(&self) -> (usize, usize) {
         (self.calls.load(Ordering::Relaxed), self.rows.load(Ordering::Relaxed))
     }
@@ -132,7 +133,21 @@ pub struct ServeArgs {
     pub device: String,
 }
 
+/// libtorch intra-op threads while serving: `OMP_NUM_THREADS` when set, else every core but one (left to the
+/// websocket I/O thread). Measured with the tiny policy on the loaded 2-core box (bench/results/serve.md): 2 threads
+/// gave a 168 ms p50 round trip (6 s p99), 1 thread 12 ms, because spinning intra-op workers starve the I/O thread.
+fn serving_threads() -> Option<usize> {
+    if std::env::var_os("OMP_NUM_THREADS").is_some() {
+        return None;
+    }
+    Some(std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2).saturating_sub(1).max(1))
+}
+
 pub fn run(a: ServeArgs) -> Result<()> {
+    if let Some(n) = serving_threads() {
+        wog_nn::set_num_threads(n);
+    }
+    tracing::info!("libtorch intra-op threads: {}", wog_nn::get_num_threads());
     let backend = WogBackend::load(&a.checkpoint, &a.device)?;
     let meta = backend.metadata();
     let cfg = ServeConfig {

@@ -13,7 +13,7 @@ import numpy as np
 from openpi_client import action_chunk_broker, base_policy, websocket_client_policy
 
 from wog_client.chunking import AdaptiveEnsembler
-from wog_client.policy import EnsemblePolicy, ReplanPolicy
+from wog_client.policy import EnsemblePolicy, ReplanPolicy, SeededPolicy
 
 HORIZON, ACTION_DIM, SIZE = 16, 7, 32
 
@@ -121,6 +121,18 @@ def main():
         obs = make_obs(rng)
         np.testing.assert_allclose(ep.infer(obs)["actions"], ref.ensemble(expected(obs)), atol=1e-5)
     check(True, "wog_client.EnsemblePolicy matches the ensemble of the expected chunks")
+
+    # noise_seed as the unmodified client packs it (python int -> msgpack int, np.uint64 -> __npgeneric__ map);
+    # wog_client.SeededPolicy adds it. The deterministic backend ignores it, so the chunk is unchanged.
+    for seed in (7, np.uint64(2**64 - 1), np.int32(3)):
+        obs = {**make_obs(rng), "noise_seed": seed}
+        np.testing.assert_allclose(policy.infer(obs)["actions"], expected(obs), atol=1e-6)
+    seeded = SeededPolicy(policy, seed=5)
+    obs = make_obs(rng)
+    np.testing.assert_allclose(seeded.infer(obs)["actions"], expected(obs), atol=1e-6)
+    check(True, "noise_seed accepted as int, np.uint64, np.int32 and through wog_client.SeededPolicy")
+    expect_runtime_error(port, key, {**make_obs(rng), "noise_seed": -1}, "'noise_seed': expected a non-negative",
+                         "negative noise_seed")
 
     # Errors surface as the client's RuntimeError; the server keeps serving.
     expect_runtime_error(port, key, make_obs(rng, prompt="__fail__"), "inference failed", "backend error")
