@@ -126,14 +126,23 @@ fn main() -> wog_data::Result<()> {
         ("decode whole episodes (frames/s)".to_string(), seq_fps),
         ("decode by seeking, 5 frames/sample (frames/s)".into(), seek_fps),
     ];
-    // 3. Loader batches/s: frame cache off (decode per sample), frame cache on, feature cache.
+    // 3. Loader batches/s: frame cache off (seek each sample's frames), frame cache on (cold: whole episodes decoded
+    // on first use), feature cache for the future frames without and with a warm frame cache.
     let spec = SampleSpec::default();
-    for (label, cache_bytes, feat) in [
-        ("loader, no frame cache (decode every sample)", 0usize, false),
-        ("loader, decoded-episode cache", frame_cache, false),
-        ("loader, feature cache for future frames", frame_cache, true),
+    for (label, cache_bytes, feat, warm) in [
+        ("loader, no frame cache (seek 5 frames/sample)", 0usize, false, false),
+        ("loader, decoded-episode cache, cold", frame_cache, false, false),
+        ("loader, feature cache for future frames, no frame cache (seek 1 frame/sample)", 0, true, false),
+        ("loader, feature cache for future frames, warm frame cache", frame_cache, true, true),
     ] {
         let ds = Arc::new(LeRobotDataset::open_with_cache(&root, cache_bytes)?);
+        if warm {
+            let t = Instant::now();
+            for e in 0..ds.num_episodes() {
+                ds.episode_frames(e, key)?;
+            }
+            println!("warmed the frame cache ({} episodes) in {:.1}s", ds.num_episodes(), t.elapsed().as_secs_f64());
+        }
         let cache = if feat {
             let name = root.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
             let dir = match args.iter().position(|a| a == "--cache-dir").and_then(|i| args.get(i + 1)) {
@@ -164,7 +173,7 @@ fn main() -> wog_data::Result<()> {
         };
         let cfg = LoaderConfig { batch_size: bs, workers, prefetch: 4, seed: 0, ..Default::default() };
         let mut l = Loader::new(vec![src], vec![1.0], cfg)?;
-        let nb = if cache_bytes == 0 { batches / 4 } else { batches };
+        let nb = batches;
         let _ = l.next_batch()?;
         let t = Instant::now();
         for _ in 0..nb {

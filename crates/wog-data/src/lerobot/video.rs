@@ -117,17 +117,73 @@ pub fn decode_at(path: &Path, wanted: &[f64], tol: f64) -> Result<Vec<Image>> {
     if !path.exists() {
         return Err(file_err(path, "video file missing"));
     }
-    let mut ictx = ff::format::input(&path).map_err(|e| file_err(path, format!("cannot open video: {e}")))?;
-    let (idx, tb, mut decoder) = {
-        let st = ictx.streams().best(ff::media::Type::Video).ok_or_else(|| file_err(path, "no video stream"))?;
-        (st.index(), st.time_base(), open_decoder(path, &st)?)
+    let key = file_key(path);
+    let mut open = match OPEN.with(|o| {
+        let mut o = o.borrow_mut();
+        o.iter().position(|(k, _)| *k == key).map(|i| o.remove(i).1)
+    }) {
+        Some(mut v) => {
+            // Reused: back to the start of the wanted range, with the decoder's state dropped.
+            v.fresh = false;
+            v
+        }
+        None => OpenVideo::open(path)?,
     };
-    let tb = f64::from(tb);
+    let images = decode_with(&mut open, path, wanted, tol)?;
+    OPEN.with(|o| {
+        let mut o = o.borrow_mut();
+        o.insert(0, (key, open));
+        o.truncate(OPEN_PER_THREAD);
+    });
+    Ok(images)
+}
+
+/// Opened files kept per thread: opening an mp4 parses its whole sample table (for a 35k-frame file that costs
+/// more than decoding a sample's frames), so each decoding thread keeps its last few files open, as LeRobot's
+/// decoder cache does.
+const OPEN_PER_THREAD: usize = 4;
+
+thread_local! {
+    static OPEN: std::cell::RefCell<Vec<(FileKey, OpenVideo)>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// (path, size, modification time): a file rewritten in place is opened afresh.
+type FileKey = (PathBuf, u64, Option<std::time::SystemTime>);
+
+fn file_key(path: &Path) -> FileKey {
+    let m = std::fs::metadata(path).ok();
+    (path.to_path_buf(), m.as_ref().map_or(0, |m| m.len()), m.and_then(|m| m.modified().ok()))
+}
+
+struct OpenVideo {
+    ictx: ff::format::context::Input,
+    idx: usize,
+    tb: f64,
+    decoder: ff::decoder::Video,
+    /// True right after opening (read position at the start); a reused file is always seeked first.
+    fresh: bool,
+}
+
+impl OpenVideo {
+    fn open(path: &Path) -> Result<Self> {
+        let ictx = ff::format::input(&path).map_err(|e| file_err(path, format!("cannot open video: {e}")))?;
+        let (idx, tb, decoder) = {
+            let st = ictx.streams().best(ff::media::Type::Video).ok_or_else(|| file_err(path, "no video stream"))?;
+            (st.index(), st.time_base(), open_decoder(path, &st)?)
+        };
+        Ok(Self { ictx, idx, tb: f64::from(tb), decoder, fresh: true })
+    }
+}
+
+fn decode_with(v: &mut OpenVideo, path: &Path, wanted: &[f64], tol: f64) -> Result<Vec<Image>> {
+    let (idx, tb) = (v.idx, v.tb);
+    let (ictx, decoder) = (&mut v.ictx, &mut v.decoder);
     let first = wanted[0];
     let last = *wanted.last().unwrap_or(&first);
-    if first - tol > 0.0 {
-        let ts = ((first - tol) * ff::ffi::AV_TIME_BASE as f64) as i64;
+    if first - tol > 0.0 || !v.fresh {
+        let ts = ((first - tol).max(0.0) * ff::ffi::AV_TIME_BASE as f64) as i64;
         ictx.seek(ts, ..ts).map_err(|e| file_err(path, format!("cannot seek to {first:.4}s: {e}")))?;
+        decoder.flush();
     }
     let mut out: Vec<Option<(f64, Image)>> = vec![None; wanted.len()];
     let mut scaler: Option<Scaler> = None;
@@ -177,7 +233,7 @@ pub fn decode_at(path: &Path, wanted: &[f64], tol: f64) -> Result<Vec<Image>> {
     let mut packet = ff::Packet::empty();
     let mut read_errors = 0;
     while !done {
-        match packet.read(&mut ictx) {
+        match packet.read(ictx) {
             Ok(()) => {}
             Err(ff::Error::Eof) => break,
             Err(e) => {
