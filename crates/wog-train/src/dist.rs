@@ -26,6 +26,12 @@ use crate::{Result, TrainError};
 use wog_dist::{Backend, DistError, GradBucketer, ProcessGroup};
 use wog_nn::{Device, Kind, Tensor};
 
+/// Whether this process is rank 0 by the environment (`RANK` unset or 0): for a CLI that prints the
+/// resolved config or the checkpoint path before or after the trainer exists.
+pub fn is_main_process() -> bool {
+    std::env::var("RANK").map(|r| r.trim() == "0" || r.trim().is_empty()).unwrap_or(true)
+}
+
 /// The seed of global micro-batch `j` of a step whose base seed is `step_seed`; `j = 0` keeps the base
 /// seed, so a single-rank run without accumulation draws what it always drew.
 pub fn micro_seed(step_seed: u64, j: usize) -> u64 {
