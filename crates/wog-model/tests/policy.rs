@@ -94,7 +94,7 @@ fn bad_inputs_name_the_input_and_the_expectation() {
     let mut b = batch(&cfg, 2);
     b.images = Tensor::rand([2, 3, 24, 24], (Kind::Float, Device::Cpu));
     let e = err(b);
-    assert!(e.contains("batch.images") && e.contains("[_, 3, 32, 32]"), "{e}");
+    assert!(e.contains("batch.images") && e.contains("[2, 3, 32, 32]"), "{e}");
 
     let mut b = batch(&cfg, 2);
     b.actions = Tensor::rand([2, 16, 7], (Kind::Float, Device::Cpu));
