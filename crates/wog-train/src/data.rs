@@ -25,7 +25,7 @@ pub struct HostBatch {
     pub width: usize,
     pub horizon: usize,
     pub action_dim: usize,
-    /// [b, H, W, 3]
+    /// [b, H, W, 3] (empty, with H = W = 0, when `image_features` carries the current frame)
     pub images: Vec<u8>,
     pub instructions: Vec<String>,
     /// [b, horizon, action_dim], normalised.
@@ -38,6 +38,8 @@ pub struct HostBatch {
     pub future_frames: Option<(usize, Vec<u8>)>,
     /// (F, tokens, dim, [b, F, tokens, dim]): cached frozen features of the future frames, instead.
     pub future_features: Option<(usize, usize, usize, Vec<f32>)>,
+    /// (tokens, dim, [b, tokens, dim]): cached frozen features of the current frame for the VLM's tower.
+    pub image_features: Option<(usize, usize, Vec<f32>)>,
     /// Dataset index of every sample (for per-dataset loss shares).
     pub dataset: Vec<usize>,
 }
@@ -61,8 +63,13 @@ impl HostBatch {
             }
             (None, None) => None,
         };
+        let vision_features = self
+            .image_features
+            .as_ref()
+            .map(|(t, d, data)| Tensor::from_slice(data).view([b, *t as i64, *d as i64]).to_device(device));
         PolicyBatch {
             images,
+            vision_features,
             instructions: self.instructions.clone(),
             actions: Tensor::from_slice(&self.actions)
                 .view([b, self.horizon as i64, self.action_dim as i64])
@@ -116,7 +123,9 @@ pub fn open_source(
 
 /// Checks that the source's shapes fit the model before the first step.
 pub fn check_fits(batch: &HostBatch, model: &wog_model::PolicyConfig) -> Result<()> {
-    if batch.height as i64 != model.vlm.image_size || batch.width as i64 != model.vlm.image_size {
+    if batch.image_features.is_none()
+        && (batch.height as i64 != model.vlm.image_size || batch.width as i64 != model.vlm.image_size)
+    {
         return Err(TrainError::Config(format!(
             "data gives {}x{} images but the model expects {s}x{s} (set vlm.image_size or the data's image size)",
             batch.height,

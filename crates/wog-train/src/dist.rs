@@ -183,6 +183,7 @@ impl HostBatch {
             has_actions: cutf(&self.has_actions),
             future_frames: self.future_frames.as_ref().map(|(f, d)| (*f, cut(d))),
             future_features: self.future_features.as_ref().map(|(f, t, d, v)| (*f, *t, *d, cutf(v))),
+            image_features: self.image_features.as_ref().map(|(t, d, v)| (*t, *d, cutf(v))),
             dataset: self.dataset[start..start + len].to_vec(),
             ..self.clone()
         }

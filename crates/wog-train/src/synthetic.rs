@@ -152,6 +152,7 @@ impl BatchSource for SyntheticSource {
             has_actions: Vec::with_capacity(size),
             future_frames: Some((c.num_future, Vec::new())),
             future_features: None,
+            image_features: None,
             dataset: Vec::with_capacity(size),
         };
         for _ in 0..size {

@@ -105,6 +105,11 @@ impl Trainer {
             open_source(&cfg.data, cfg.run.seed, global, key.as_ref().map(|(a, b)| (a.as_str(), b.as_str())))?;
         let probe = source.next_shard(cfg.batch.size, dp.rank(), dp.world())?;
         check_fits(&probe, &model_cfg)?;
+        if probe.image_features.is_some() {
+            policy
+                .check_cached_vision(&cfg.objective)
+                .map_err(|e| TrainError::Config(format!("data.cache_current_frame: {e}")))?;
+        }
         if cfg.objective.needs_future() && probe.future_frames.is_none() && probe.future_features.is_none() {
             return Err(TrainError::Config(
                 "this objective needs future frames or cached features, but the data provides neither".into(),
