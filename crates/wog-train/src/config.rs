@@ -154,8 +154,19 @@ fn read_chain(path: &Path, depth: usize) -> Result<toml::Value> {
     if depth > 8 {
         return Err(TrainError::Config(format!("{}: `extends` nests deeper than 8 (a cycle?)", path.display())));
     }
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| TrainError::Config(format!("{}: cannot read preset: {e}", path.display())))?;
+    // `extends = ["stage1", "encoders/dino-vae"]`: a name without extension means the `.toml` file.
+    let with_ext;
+    let path = if !path.exists() && path.extension().is_none() {
+        with_ext = path.with_extension("toml");
+        with_ext.as_path()
+    } else {
+        path
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        let known = presets_in(path.parent().unwrap_or(Path::new(".")));
+        let hint = if known.is_empty() { String::new() } else { format!(" (presets there: {})", known.join(", ")) };
+        TrainError::Config(format!("{}: cannot read preset: {e}{hint}", path.display()))
+    })?;
     let mut v: toml::Value =
         toml::from_str(&text).map_err(|e| TrainError::Config(format!("{}: {}", path.display(), e.message())))?;
     let dir = path.parent().unwrap_or(Path::new("."));
@@ -179,6 +190,18 @@ fn read_chain(path: &Path, depth: usize) -> Result<toml::Value> {
         return Ok(base);
     }
     Ok(v)
+}
+
+/// The preset names (`*.toml` stems) in a folder, sorted; empty when it cannot be read.
+fn presets_in(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| e.file_name().to_str()?.strip_suffix(".toml").map(str::to_string))
+        .collect();
+    v.sort();
+    v
 }
 
 /// Paths in presets are relative to the preset file: `model` (when a string).

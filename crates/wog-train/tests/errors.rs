@@ -40,7 +40,14 @@ fn mistyped_keys_and_unknown_presets_fail_with_one_line() {
     let c = wog_train::TrainConfig::load(&t.join("stage1.toml"), &["model_patch.future.encoderz=[]".into()]).unwrap();
     one_line(wog_train::Trainer::new(c, false).err().unwrap(), &["encoderz"]);
     // An unknown preset, named directly or inside an extends list.
-    one_line(wog_train::TrainConfig::load(&t.join("stage3.toml"), &[]).unwrap_err(), &["stage3.toml"]);
+    one_line(wog_train::TrainConfig::load(&t.join("stage3.toml"), &[]).unwrap_err(), &["stage3.toml", "stage2"]);
+    // Names without `.toml` in an extends list are the preset files (and a wrong one lists the right ones).
+    let f =
+        write(&dir, "short.toml", &format!("extends = [{:?}, {:?}]\n", t.join("stage1"), t.join("encoders/dino-vae")));
+    let c = wog_train::TrainConfig::load(&f, &[]).unwrap();
+    assert_eq!(c.policy_config().unwrap().future.encoders.len(), 2);
+    let f = write(&dir, "short-bad.toml", &format!("extends = [{:?}]\n", t.join("encoders/dino-sig")));
+    one_line(wog_train::TrainConfig::load(&f, &[]).unwrap_err(), &["dino-sig.toml", "dino-siglip"]);
     let f = write(
         &dir,
         "bad-extends.toml",
