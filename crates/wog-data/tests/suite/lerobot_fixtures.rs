@@ -1,4 +1,5 @@
-//! Datasets laid out exactly as LeRobot writes them (tools/fixtures/gen_lerobot.py, committed under
+//! Datasets laid out exactly as LeRobot writes them (tools/fixtures/gen_lerobot.py, and two written by LeRobot
+//! 0.4.4 itself with tools/lerobot/gen_fixtures.py; committed under
 //! fixtures/lerobot/): lengths, tasks, frame indices, timestamps, actions and frame contents after decoding.
 
 use std::path::PathBuf;
@@ -87,4 +88,16 @@ fn v30_png_images_are_lossless() {
 #[test]
 fn v21_h264_reads() {
     check("v21_h264", 3.0);
+}
+
+/// Written by LeRobot 0.4.4's own `LeRobotDataset.create` (tools/lerobot/gen_fixtures.py): h264 video.
+#[test]
+fn v30_written_by_lerobot_itself_h264() {
+    check("v30_lerobot_h264", 3.0);
+}
+
+/// Written by LeRobot 0.4.4's own `LeRobotDataset.create` with `use_videos=False`: PNG images in the parquet.
+#[test]
+fn v30_written_by_lerobot_itself_png() {
+    check("v30_lerobot_png", 0.0);
 }
