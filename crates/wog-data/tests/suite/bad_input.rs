@@ -157,3 +157,43 @@ fn not_a_dataset_and_bad_info() {
     one_line(&e);
     assert!(e.contains("info.json") && e.contains("missing field"), "{e}");
 }
+
+#[test]
+fn corrupt_mp4_through_a_seeking_sample() {
+    // No frame cache: the sample seeks to its 5 frames; a corrupt file is still one line naming it.
+    let (_d, root) = video_ds();
+    let p = root.join(MP4);
+    let mut bytes = std::fs::read(&p).unwrap();
+    for b in bytes.iter_mut().skip(64).step_by(5) {
+        *b ^= 0xa5;
+    }
+    std::fs::write(&p, bytes).unwrap();
+    let ds = LeRobotDataset::open_with_cache(&root, 0).unwrap();
+    let spec = wog_data::SampleSpec::default();
+    let e = wog_data::build_sample(&ds, "d", 1, 1, &spec, None, &wog_data::ActionTransform::Identity, true)
+        .unwrap_err()
+        .to_string();
+    one_line(&e);
+    assert!(e.contains("file-000.mp4"), "{e}");
+}
+
+#[test]
+fn video_rewritten_in_place_is_reopened_and_a_deleted_one_is_missing() {
+    // Each thread keeps recently opened mp4s open; a file replaced under the same path must not be read stale.
+    let (_d, root) = video_ds();
+    let ds = LeRobotDataset::open_with_cache(&root, 0).unwrap();
+    // Episode 1 frame 0 is the file's frame 4 (episodes of 4 frames).
+    let before = ds.frames_at(1, "observation.image", &[0]).unwrap();
+    assert!(before[0].mean_abs_diff(&picture(1, 0)) < 3.0);
+    let other = tempfile::tempdir().unwrap();
+    let oroot = other.path().join("ds");
+    write(&oroot, &[6, 4], h264());
+    std::fs::copy(oroot.join(MP4), root.join(MP4)).unwrap();
+    // The file's frame 4 is now the other dataset's episode 0 frame 4.
+    let after = ds.frames_at(1, "observation.image", &[0]).unwrap();
+    assert!(after[0].mean_abs_diff(&picture(0, 4)) < 3.0, "the file kept open was read, not the rewritten one");
+    std::fs::remove_file(root.join(MP4)).unwrap();
+    let e = ds.frames_at(0, "observation.image", &[1]).unwrap_err().to_string();
+    one_line(&e);
+    assert!(e.contains("file-000.mp4") && e.contains("missing"), "{e}");
+}
