@@ -5,6 +5,6 @@
 use anyhow::Result;
 use std::path::Path;
 
-pub fn run(ckpt: &Path, image: &Path, prompt: &str, resize: bool, device: &str) -> Result<()> {
-    crate::serve::act(ckpt, image, prompt, resize, device)
+pub fn run(ckpt: &Path, image: &Path, prompt: &str, resize: bool, device: &str, seed: Option<u64>) -> Result<()> {
+    crate::serve::act(ckpt, image, prompt, resize, device, seed)
 }

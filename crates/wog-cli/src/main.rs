@@ -77,6 +77,9 @@ enum Cmd {
         resize: bool,
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// Seed of the sampler's initial noise (default: the seed a fresh `wog serve` gives its first request).
+        #[arg(long)]
+        seed: Option<u64>,
     },
     /// Serve a checkpoint over openpi's websocket + msgpack protocol (the unmodified openpi-client drives it).
     Serve {
@@ -97,6 +100,16 @@ enum Cmd {
         resize: bool,
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// Server seed: request r of connection c samples its noise from seed mix(N, c, r) unless the
+        /// request carries `noise_seed`, so answers never depend on batching.
+        #[arg(long, default_value_t = 0)]
+        noise_seed: u64,
+        /// How long the batcher waits for more requests to fuse (with --max-batch > 1).
+        #[arg(long)]
+        batch_timeout_ms: Option<u64>,
+        /// libtorch intra-op threads (default: OMP_NUM_THREADS, else every core but one).
+        #[arg(long)]
+        threads: Option<usize>,
     },
     /// Inspect or re-compute a LeRobot dataset.
     Dataset {
@@ -170,11 +183,17 @@ fn run(cli: Cli) -> Result<()> {
                 println!("{resolved}");
                 return Ok(());
             }
-            eprintln!("resolved config ({}):\n{resolved}", config.display());
+            // Data-parallel runs: only rank 0 speaks (every rank trains).
+            let main = wog_train::dist::is_main_process();
+            if main {
+                eprintln!("resolved config ({}):\n{resolved}", config.display());
+            }
             let mut trainer = wog_train::Trainer::new(cfg, resume)?;
             let s = trainer.run().context("training")?;
-            println!("checkpoint: {}", s.checkpoint.display());
-            println!("metrics: {}", s.metrics.display());
+            if main {
+                println!("checkpoint: {}", s.checkpoint.display());
+                println!("metrics: {}", s.metrics.display());
+            }
             Ok(())
         }
         Cmd::Params { model, json } => params::run(&model, json),
@@ -185,12 +204,32 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Bench { model, batch, steps, torch, out } => {
             bench::run(bench::BenchArgs { model: &model, batch, steps, torch, out: out.as_deref() })
         }
-        Cmd::Act { checkpoint, image, prompt, resize, device } => {
-            act::run(&checkpoint, &image, &prompt, resize, &device)
+        Cmd::Act { checkpoint, image, prompt, resize, device, seed } => {
+            act::run(&checkpoint, &image, &prompt, resize, &device, seed)
         }
-        Cmd::Serve { checkpoint, port, host, api_key, max_batch, resize, device } => {
-            serve::run(serve::ServeArgs { checkpoint, host, port, api_key, max_batch, resize, device })
-        }
+        Cmd::Serve {
+            checkpoint,
+            port,
+            host,
+            api_key,
+            max_batch,
+            resize,
+            device,
+            noise_seed,
+            batch_timeout_ms,
+            threads,
+        } => serve::run(serve::ServeArgs {
+            checkpoint,
+            host,
+            port,
+            api_key,
+            max_batch,
+            resize,
+            device,
+            noise_seed,
+            batch_timeout_ms,
+            threads,
+        }),
         Cmd::Dataset { cmd: DatasetCmd::Info { path, json } } => dataset::info(&path, json),
         Cmd::Dataset { cmd: DatasetCmd::Stats { path } } => dataset::stats(&path),
         Cmd::Cache { cmd: CacheCmd::Build { dataset, model, seed, image_key, batch, device } } => {

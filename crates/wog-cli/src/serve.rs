@@ -131,6 +131,9 @@ pub struct ServeArgs {
     pub max_batch: usize,
     pub resize: bool,
     pub device: String,
+    pub noise_seed: u64,
+    pub batch_timeout_ms: Option<u64>,
+    pub threads: Option<usize>,
 }
 
 /// libtorch intra-op threads while serving: `OMP_NUM_THREADS` when set, else every core but one (left to the
@@ -144,7 +147,7 @@ fn serving_threads() -> Option<usize> {
 }
 
 pub fn run(a: ServeArgs) -> Result<()> {
-    if let Some(n) = serving_threads() {
+    if let Some(n) = a.threads.or_else(serving_threads) {
         wog_nn::set_num_threads(n);
     }
     tracing::info!("libtorch intra-op threads: {}", wog_nn::get_num_threads());
@@ -157,6 +160,8 @@ pub fn run(a: ServeArgs) -> Result<()> {
         max_batch: a.max_batch.max(1),
         resize_images: a.resize,
         expected_image: meta.image_size,
+        noise_seed: a.noise_seed,
+        batch_timeout_ms: a.batch_timeout_ms.unwrap_or(ServeConfig::default().batch_timeout_ms),
         ..ServeConfig::default()
     };
     let rt = tokio_rt(cfg.io_threads)?;
@@ -178,7 +183,7 @@ fn tokio_rt(threads: usize) -> Result<tokio::runtime::Runtime> {
 }
 
 /// `wog act`: one chunk for one image file through the same backend as the server.
-pub fn act(checkpoint: &Path, image: &Path, prompt: &str, resize: bool, device: &str) -> Result<()> {
+pub fn act(checkpoint: &Path, image: &Path, prompt: &str, resize: bool, device: &str, seed: Option<u64>) -> Result<()> {
     let backend = WogBackend::load(checkpoint, device)?;
     let s = backend.image_size();
     let img = ImageU8::load(image).map_err(anyhow::Error::msg)?;
@@ -195,7 +200,7 @@ pub fn act(checkpoint: &Path, image: &Path, prompt: &str, resize: bool, device: 
     } else {
         img
     };
-    let obs = Observation { image: img, wrist_image: None, state: None, prompt: prompt.to_string(), noise_seed: None };
+    let obs = Observation { image: img, wrist_image: None, state: None, prompt: prompt.to_string(), noise_seed: seed };
     let chunk = backend.infer(std::slice::from_ref(&obs))?.remove(0);
     let rows: Vec<&[f32]> = (0..chunk.horizon).map(|t| chunk.row(t)).collect();
     println!("{}", serde_json::to_string(&serde_json::json!({ "actions": rows, "normalised": backend.normalised() }))?);
