@@ -8,7 +8,7 @@
 use crate::config::FutureConfig;
 use crate::query::{out_proj, QueryTransformer};
 use crate::{PolicyError, Result};
-use wog_nn::layers::{LayerNorm, Linear};
+use wog_nn::layers::{sinusoidal_embedding, LayerNorm, Linear};
 use wog_nn::{Init, Path, Tensor};
 
 /// Features of one frozen encoder for the future frames: [batch, frames, tokens, dim].
@@ -33,6 +33,22 @@ pub struct FutureEncoder {
 /// Most frames any encoder can present (the VAE sees current + futures).
 fn max_frames(cfg: &FutureConfig) -> i64 {
     cfg.num_frames as i64 + 1
+}
+
+/// Fixed (parameter-free) position of each token inside its frame, [tokens, hidden]: a 2-D sinusoid
+/// (half the channels for the row, half for the column) when the tokens form a square grid, else 1-D.
+/// The Q-Former's cross-attention is blind to token order, so without this it cannot tell where in
+/// the frame a feature sits, and motion (where the scene goes between future frames) is invisible.
+fn spatial_embedding(tokens: i64, hidden: i64, device: wog_nn::Device) -> Tensor {
+    let idx = Tensor::arange(tokens, (wog_nn::Kind::Float, device));
+    let g = (tokens as f64).sqrt().round() as i64;
+    if g * g == tokens && hidden % 4 == 0 {
+        let (row, col) = ((&idx / g as f64).floor(), idx.fmod(g as f64));
+        let half = hidden / 2;
+        Tensor::cat(&[sinusoidal_embedding(&row, half, 100.0), sinusoidal_embedding(&col, half, 100.0)], -1)
+    } else {
+        sinusoidal_embedding(&idx, hidden, 1000.0)
+    }
 }
 
 impl FutureEncoder {
@@ -97,7 +113,9 @@ impl FutureEncoder {
                 )));
             }
             let (b, fr, p) = (s[0], s[1], s[2]);
+            let h = proj.weight.size()[0];
             let x = proj.forward(&f.to_kind(proj.weight.kind()))
+                + spatial_embedding(p, h, f.device()).to_kind(proj.weight.kind()).view([1, 1, p, h])
                 + self.type_embed.get(i as i64).view([1, 1, 1, -1])
                 + self.frame_embed.narrow(0, 0, fr).view([1, fr, 1, -1]);
             parts.push(x.reshape([b, fr * p, -1]));
