@@ -106,6 +106,41 @@ def evaluate(wog: str, ckpt: Path | None, out: Path, args) -> dict:
     return json.loads((out / "results.json").read_text())
 
 
+def offline(wog: str, ckpt: Path, data: Path, out: Path, batches: int) -> dict:
+    """Held-out losses of one checkpoint on `data` (`wog train --eval-only`): flow loss from z, flow loss with the
+    true future conditions O^c (stage I's upper bound), per-query cosine of the predicted O^c."""
+    if out.exists():
+        return json.loads(out.read_text())
+    cmd = [wog, "train", "--config", "configs/train/metaworld/wog-stage1.toml", "--eval-only"]
+    for s in (f'run.init_from="{ckpt}"', f'data.dataset="{data}"', "data.held_out_every=2",
+              f"run.eval_batches={batches}", f'run.out_dir="{out.parent / "offline-tmp"}"'):
+        cmd += ["--set", s]
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=dict(os.environ, RUST_LOG="warn"))
+    if r.returncode != 0:
+        raise SystemExit(f"error: offline evaluation of {ckpt} failed:\n{r.stderr[-2000:]}")
+    m = json.loads(r.stdout.strip().splitlines()[-1])
+    out.write_text(json.dumps(m))
+    return m
+
+
+def offline_table(rows: dict[str, list[dict]], data: Path) -> str:
+    lines = ["", f"Held-out losses on {data} (every 2nd episode of demos on the eval layouts; `wog train --eval-only`), "
+             "mean ± sd over seeds: flow loss of the head from z alone, flow loss with the true future conditions "
+             "[z; O^c] (the stage-I upper bound; meaningful for checkpoints whose Q-Former was trained), and the "
+             "mean and lowest/highest per-query cosine between the predicted and the true O^c.", "",
+             "| checkpoint | flow from z | flow with true O^c | cos(pred, O^c) mean | per-query min / max |",
+             "|---|---|---|---|---|"]
+    fmt = lambda xs: (f"{spread(xs)[0]:.4f} ± {spread(xs)[1]:.4f}" if len(xs) > 1 else f"{xs[0]:.4f}") if xs else "-"
+    for name, ms in rows.items():
+        fz = [m["flow_from_z"] for m in ms]
+        ff = [m["flow_with_future"] for m in ms if m.get("flow_with_future") is not None]
+        cm = [m["condition_cos_mean"] for m in ms if m.get("condition_cos_mean") is not None]
+        pq = [q for m in ms for q in (m.get("condition_cos_per_query") or [])]
+        mm = f"{min(pq):.3f} / {max(pq):.3f}" if pq else "-"
+        lines.append(f"| {name} | {fmt(fz)} | {fmt(ff)} | {fmt(cm)} | {mm} |")
+    return "\n".join(lines) + "\n"
+
+
 def spread(xs: list[float]) -> tuple[float, float]:
     """Mean and sample standard deviation (0 for one seed)."""
     return statistics.fmean(xs), (statistics.stdev(xs) if len(xs) > 1 else 0.0)
@@ -193,6 +228,9 @@ def main() -> None:
     ap.add_argument("--videos", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], help="extra --set for every training run")
     ap.add_argument("--wog", default=None, help="the wog binary (default $CARGO_TARGET_DIR/debug/wog)")
+    ap.add_argument("--offline-data", type=Path, default=None,
+                    help="a LeRobot dataset of demos on the eval layouts (feature cache built) for held-out losses")
+    ap.add_argument("--offline-batches", type=int, default=20)
     args = ap.parse_args()
     wog = args.wog or str(Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "debug" / "wog")
     out = args.out if args.out.is_absolute() else ROOT / args.out
@@ -243,8 +281,21 @@ def main() -> None:
                "conditions": conditions, "train_seconds": train_s, "results": results,
                "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
                                         text=True).stdout.strip()}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
     md = tables(summary, tasks, conditions)
+    if args.offline_data:
+        od = args.offline_data if args.offline_data.is_absolute() else ROOT / args.offline_data
+        run([wog, "cache", "build", "--dataset", str(od), "--model", "configs/models/metaworld-cpu.toml", "--batch", "32"])
+        rows: dict[str, list[dict]] = {}
+        for seed in seeds:
+            sd = out / f"seed{seed}"
+            for name in ("wog-stage1", *variants):
+                ck = sd / name
+                if (ck / "checkpoints" / "latest").exists():
+                    log(f"held-out losses {name} seed {seed}")
+                    rows.setdefault(name, []).append(offline(wog, ck, od, ck / "offline.json", args.offline_batches))
+        summary["offline"] = rows
+        md += offline_table(rows, od)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
     (out / "results.md").write_text(md)
     bar_chart(summary, tasks, conditions, out / "results.png")
     print(md)

@@ -34,6 +34,11 @@ enum Cmd {
         /// Print the resolved config and exit.
         #[arg(long)]
         print_config: bool,
+        /// Train nothing: evaluate the policy (`run.init_from`) on the held-out split (`data.held_out_every`,
+        /// or the synthetic task's held-out draws) and print the metrics as JSON: flow loss from z, flow loss
+        /// with the true future conditions (stage I's upper bound), per-query condition cosine.
+        #[arg(long)]
+        eval_only: bool,
     },
     /// Render a run's metrics.jsonl (losses, lr, grad norm, condition cosine) to a PNG.
     Plot {
@@ -176,7 +181,7 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
-        Cmd::Train { config, overrides, resume, print_config } => {
+        Cmd::Train { config, overrides, resume, print_config, eval_only } => {
             let cfg = wog_train::TrainConfig::load(&config, &overrides)?;
             let resolved = cfg.resolved_toml()?;
             if print_config {
@@ -189,6 +194,16 @@ fn run(cli: Cli) -> Result<()> {
                 eprintln!("resolved config ({}):\n{resolved}", config.display());
             }
             let mut trainer = wog_train::Trainer::new(cfg, resume)?;
+            if eval_only {
+                let m = trainer.evaluate().context("evaluation")?;
+                if m.is_null() {
+                    anyhow::bail!("--eval-only: the data has no held-out split; set data.held_out_every = N (N >= 2)");
+                }
+                if main {
+                    println!("{m}");
+                }
+                return Ok(());
+            }
             let s = trainer.run().context("training")?;
             if main {
                 println!("checkpoint: {}", s.checkpoint.display());

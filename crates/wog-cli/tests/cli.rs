@@ -255,3 +255,22 @@ fn launch_runs_n_ranks_of_this_binary() {
     assert!(!bad.status.success(), "a failing rank must fail the launch");
     assert!(String::from_utf8_lossy(&bad.stderr).contains("rank"), "the error names the rank");
 }
+
+#[test]
+fn train_eval_only_scores_a_checkpoint_on_held_out_data_and_writes_nothing() {
+    let ck = checkpoint();
+    let out = tmp("eval-only").join("never-created");
+    let (init, set_out) = (format!("run.init_from=\"{}\"", ck.display()), format!("run.out_dir=\"{}\"", out.display()));
+    let args = ["train", "--config", "configs/train/stage1.toml", "--eval-only", "--set", &init, "--set", &set_out];
+    let args = [&args[..], &["--set", "run.eval_batches=2", "--set", "run.threads=1"]].concat();
+    let stdout = ok(wog(&args), "wog train --eval-only");
+    let m: serde_json::Value = serde_json::from_str(stdout.trim().lines().last().unwrap()).expect("one JSON line");
+    for key in ["flow_from_z", "flow_with_future", "condition_cos_mean"] {
+        let v = m[key].as_f64().unwrap_or_else(|| panic!("{key} missing in {m}"));
+        assert!(v.is_finite(), "{key} = {v}");
+    }
+    assert_eq!(m["condition_cos_per_query"].as_array().map(|a| a.len()), Some(16), "{m}");
+    // The two flow losses share τ and noise, so they differ only through the conditions.
+    assert_ne!(m["flow_from_z"], m["flow_with_future"], "{m}");
+    assert!(!out.exists(), "--eval-only created {}", out.display());
+}

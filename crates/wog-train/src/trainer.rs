@@ -203,9 +203,8 @@ impl Trainer {
                 // bf16: autocast computes the matmul-type ops in bf16 from the f32 master weights (the
                 // optimizer, its state and the gradients stay f32); losses and norms stay f32.
                 let device = self.policy.device();
-                let out = wog_nn::autocast::with_autocast(device, kind, || {
-                    self.policy.loss(&batch, &self.cfg.objective)
-                })??;
+                let out =
+                    wog_nn::autocast::with_autocast(device, kind, || self.policy.loss(&batch, &self.cfg.objective))??;
                 fwd_s += tf.elapsed().as_secs_f64();
                 let tb = Instant::now();
                 (&out.total / accum as f64).backward();
@@ -297,13 +296,21 @@ impl Trainer {
         let Some(mut held) = self.source.held_out() else { return Ok(json!(null)) };
         let _g = wog_nn::no_grad_guard();
         wog_nn::manual_seed(step_seed(self.cfg.run.seed, u64::MAX));
-        let (mut flow, mut cos, mut n) = (0.0, None::<Tensor>, 0.0);
-        for _ in 0..self.cfg.run.eval_batches.max(1) {
+        let (mut flow, mut flow_future, mut cos, mut n) = (0.0, 0.0, None::<Tensor>, 0.0);
+        for i in 0..self.cfg.run.eval_batches.max(1) {
             let hb = held.next_shard(self.cfg.batch.size, self.dp.rank(), self.dp.world())?;
             let batch = hb.to_policy_batch(self.policy.device());
+            // The same τ and noise for both losses of a batch, so their difference is the conditions'.
+            let batch_seed = step_seed(self.cfg.run.seed, u64::MAX - 1 - i as u64);
+            wog_nn::manual_seed(batch_seed);
             let out = self.policy.loss(&batch, &wog_model::Objective::vanilla())?;
             flow += f64::try_from(&out.flow).unwrap_or(f64::NAN);
             if batch.future.is_some() {
+                // Stage I's loss with the true O^c of the future frames: the upper bound that stage II's
+                // predictor is trained to approach.
+                wog_nn::manual_seed(batch_seed);
+                let up = self.policy.loss(&batch, &wog_model::Objective::stage1())?;
+                flow_future += f64::try_from(&up.flow).unwrap_or(f64::NAN);
                 let c = self.policy.condition_cosine(&batch)?;
                 cos = Some(match cos {
                     Some(a) => a + c,
@@ -314,18 +321,25 @@ impl Trainer {
         }
         if self.dp.world() > 1 {
             let w = self.dp.world() as f64;
-            let mut v = vec![flow / w];
+            let mut v = vec![flow / w, flow_future / w];
             if let Some(c) = &cos {
                 v.extend(Vec::<f64>::try_from(&(c.to_kind(Kind::Double) / w)).map_err(wog_nn::NnError::from)?);
             }
             self.dp.sum(&mut v, self.step)?;
             flow = v[0];
-            cos = cos.map(|_| Tensor::from_slice(&v[1..]));
+            flow_future = v[1];
+            cos = cos.map(|_| Tensor::from_slice(&v[2..]));
         }
         let per_query: Option<Vec<f64>> =
             cos.map(|c| Vec::<f64>::try_from(&(c.to_kind(Kind::Double) / n)).unwrap_or_default());
         let mean = per_query.as_ref().map(|v| v.iter().sum::<f64>() / v.len().max(1) as f64);
-        Ok(json!({ "flow_from_z": flow / n, "condition_cos_mean": mean, "condition_cos_per_query": per_query }))
+        let flow_with_future = per_query.as_ref().map(|_| flow_future / n);
+        Ok(json!({
+            "flow_from_z": flow / n,
+            "flow_with_future": flow_with_future,
+            "condition_cos_mean": mean,
+            "condition_cos_per_query": per_query
+        }))
     }
 
     /// Writes a checkpoint of the current state (rank 0 writes; under ZeRO-1 every rank must call it, as
