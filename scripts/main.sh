@@ -16,9 +16,13 @@ steps="${WOG_MAIN_STEPS:-300}"
 out=runs/main
 mkdir -p "$out"
 
-echo "[main] building wog"
-cargo build -q -p wog-cli
-wog="${CARGO_TARGET_DIR:-target}/debug/wog"
+if [ -n "${WOG_BIN:-}" ]; then
+  wog="$WOG_BIN" # a prebuilt binary (the tests pass the one cargo test built, whose dependency features differ)
+else
+  echo "[main] building wog"
+  cargo build -q -p wog-cli
+  wog="${CARGO_TARGET_DIR:-target}/debug/wog"
+fi
 
 echo "[main] demonstrations: $tasks x $episodes (train layouts: MT1 seed 0)"
 rm -rf "$out/data" "$out/stage1" "$out/stage2" "$out/eval"

@@ -14,4 +14,6 @@ PYTHONPATH=python MUJOCO_GL=egl .venvs/sim/bin/python -m pytest sim/metaworld/te
 # Issue 7's smoke test of the main job's plumbing (not its success rate): demos for 1 task x 2 episodes,
 # 30 steps of each stage on them, one closed-loop episode through `wog serve` and the openpi client.
 echo "[test] main-job smoke: scripts/main.sh at a tiny budget"
-WOG_NO_PROGRESS=1 WOG_MAIN_EPISODES=2 WOG_MAIN_STEPS=30 WOG_MAIN_EVAL_EPISODES=1 bash scripts/main.sh
+# It reuses the wog binary that cargo test built for wog-cli's tests: `cargo build -p wog-cli` alone resolves other
+# dependency features and would rebuild arrow, image, ... (about 3 minutes on 2 cores).
+WOG_BIN="${CARGO_TARGET_DIR:-$root/target}/debug/wog" WOG_NO_PROGRESS=1 WOG_MAIN_EPISODES=2 WOG_MAIN_STEPS=30 WOG_MAIN_EVAL_EPISODES=1 bash scripts/main.sh

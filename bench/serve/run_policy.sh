@@ -20,9 +20,12 @@ requests="${REQUESTS:-80}"
 warmup="${WARMUP:-3}" # per client
 # libtorch intra-op threads of `wog serve` (OMP_NUM_THREADS); 1 avoids spinning worker threads on a loaded 2-core box.
 threads="${SERVE_THREADS:-1}"
-size=32 # the tiny preset's image size (the server refuses other sizes)
+# CHECKPOINT=DIR serves that checkpoint instead (e.g. a Meta-World CPU-preset run, with SIZE=128 ACTION_DIM=4).
+size="${SIZE:-32}" # the checkpoint's image size (the server refuses other sizes); 32 for the tiny preset
+action_dim="${ACTION_DIM:-2}"
+label="${LABEL:-tiny policy}"
 
-ck="$work/stage2"
+ck="${CHECKPOINT:-$work/stage2}"
 if [ ! -d "$ck/checkpoints" ]; then
   "$wog" train --config configs/train/stage1.toml --set run.steps=20 --set "run.out_dir=$work/stage1" \
     --set run.eval_every=1000 >&2
@@ -44,10 +47,10 @@ stop() { kill "$pid"; wait "$pid" 2>/dev/null || true; pid=; }
 
 for mb in 1 8; do
   OMP_NUM_THREADS=$threads "$wog" serve --checkpoint "$ck" --port 18710 --max-batch $mb 2>/dev/null & pid=$!
-  wait_port 18710; run_suite "wog serve, tiny policy, max_batch $mb ($threads libtorch thread)" 18710; stop
+  wait_port 18710; run_suite "wog serve, $label, max_batch $mb ($threads libtorch thread)" 18710; stop
 done
 
-"$bin" server --port 18711 --horizon 16 --action-dim 2 & pid=$!
+"$bin" server --port 18711 --horizon 16 --action-dim "$action_dim" & pid=$!
 wait_port 18711; run_suite "wog-serve, trivial policy (protocol only)" 18711; stop
 
 "$py" bench/serve/openpi_ref_server.py 18712 & pid=$!
