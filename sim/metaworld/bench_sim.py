@@ -202,7 +202,7 @@ def bar_chart(summary: dict, tasks: list[str], conditions: list[str], path: Path
             per = [[100 * r["conditions"][cond]["tasks"][t]["rate"] for t in tasks] for r in runs]
             per = [row + [statistics.fmean(row)] for row in per]
             arr = np.array(per)
-            ax.bar(x + (i - (len(names) - 1) / 2) * w, arr.mean(0), w, yerr=arr.std(0) if len(per) > 1 else None,
+            ax.bar(x + (i - (len(names) - 1) / 2) * w, arr.mean(0), w, yerr=arr.std(0, ddof=1) if len(per) > 1 else None,
                    label=v, capsize=2)
         ax.set_xticks(x, cols, rotation=30, ha="right")
         ax.set_ylim(0, 105)
