@@ -221,7 +221,9 @@ def main() -> None:
     ap.add_argument("--tasks", default="reach-v3,push-v3,pick-place-v3,door-open-v3,drawer-open-v3,drawer-close-v3,"
                     "button-press-topdown-v3,button-press-v3,window-open-v3,window-close-v3")
     ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--steps", type=int, default=2000, help="optimizer steps per variant (WoG: half per stage)")
+    # 1400: WoG's two stages take ~20 min on 2 cores (measured 0.88 s/step stage I, 0.80 s stage II at batch 32;
+    # vanilla 0.63 s, ~15 min), the per-variant limit.
+    ap.add_argument("--steps", type=int, default=1400, help="optimizer steps per variant (WoG: half per stage)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--eval-episodes", type=int, default=10)
     ap.add_argument("--shifts", default="none,lighting,table,camera")
