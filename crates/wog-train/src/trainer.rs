@@ -295,7 +295,6 @@ impl Trainer {
     pub fn evaluate(&mut self) -> Result<serde_json::Value> {
         let Some(mut held) = self.source.held_out() else { return Ok(json!(null)) };
         let _g = wog_nn::no_grad_guard();
-        wog_nn::manual_seed(step_seed(self.cfg.run.seed, u64::MAX));
         let (mut flow, mut flow_future, mut cos, mut n) = (0.0, 0.0, None::<Tensor>, 0.0);
         for i in 0..self.cfg.run.eval_batches.max(1) {
             let hb = held.next_shard(self.cfg.batch.size, self.dp.rank(), self.dp.world())?;
