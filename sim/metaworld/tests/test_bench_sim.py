@@ -1,0 +1,48 @@
+"""bench_sim's tables: mean ± sample sd over seeds per task and on average, and the held-out loss table."""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import bench_sim  # noqa: E402
+
+
+def result(rates: dict[str, float]) -> dict:
+    return {"conditions": {"none": {"tasks": {t: {"rate": r} for t, r in rates.items()}}}}
+
+
+def test_success_table_reports_mean_and_sample_sd_over_seeds():
+    tasks = ["reach-v3", "push-v3"]
+    summary = {
+        "seeds": [0, 1, 2],
+        "eval_episodes": 2,
+        "train_seconds": {"vanilla": [60.0, 120.0, 180.0], "wog": [], "no-cotrain": []},
+        "results": {
+            "expert": [result({"reach-v3": 1.0, "push-v3": 1.0})],
+            "vanilla": [result({"reach-v3": 0.0, "push-v3": 0.5}), result({"reach-v3": 0.5, "push-v3": 0.5}),
+                        result({"reach-v3": 1.0, "push-v3": 0.5})],
+        },
+    }
+    md = bench_sim.tables(summary, tasks, ["none"])
+    rows = {line.split("|")[1].strip(): line for line in md.splitlines() if line.startswith("| ")}
+    # reach: 0, 50, 100 -> mean 50, sample sd 50; push: 50 x3 -> 50 ± 0; averages 25, 50, 75 -> 50 ± 25.
+    assert "| vanilla | 50 ± 50 | 50 ± 0 | **50.0 ± 25.0** |" == rows["vanilla"]
+    assert "| expert | 100 | 100 | **100.0** |" == rows["expert"]
+    assert "wog" not in rows
+    assert "vanilla 2.0" in md  # minutes of training, mean over seeds
+
+
+def test_offline_table_lists_each_checkpoint_with_its_spread():
+    rows = {
+        "wog": [{"flow_from_z": 0.3, "flow_with_future": 0.5, "condition_cos_mean": 0.8,
+                 "condition_cos_per_query": [0.7, 0.9]},
+                {"flow_from_z": 0.5, "flow_with_future": 0.7, "condition_cos_mean": 0.6,
+                 "condition_cos_per_query": [0.5, 0.65]}],
+        "vanilla": [{"flow_from_z": 0.25, "flow_with_future": None, "condition_cos_mean": None,
+                     "condition_cos_per_query": None}],
+    }
+    md = bench_sim.offline_table(rows, Path("/data/eval"))
+    lines = [line for line in md.splitlines() if line.startswith("| ")]
+    assert lines[1] == "| wog | 0.4000 ± 0.1414 | 0.6000 ± 0.1414 | 0.7000 ± 0.1414 | 0.500 / 0.900 |"
+    assert lines[2] == "| vanilla | 0.2500 | - | - | - |"
