@@ -39,6 +39,10 @@ impl Dtype {
         let s = raw;
         let shown = crate::error::one_line(raw, 16);
         let b = s.as_bytes();
+        // numpy also accepts the bare type character ("O"); an object array is refused by name either way.
+        if s == "O" {
+            return Err(format!("object dtype '{shown}' is not supported (arrays must be numeric)"));
+        }
         if b.len() < 2 || !s.is_ascii() {
             return Err(format!("dtype '{shown}' is not a numpy dtype string such as '|u1' or '<f4'"));
         }

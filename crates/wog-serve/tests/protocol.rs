@@ -275,3 +275,13 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn a_bare_object_dtype_is_refused_as_an_object_dtype() {
+    // numpy accepts "O" as well as "|O"; both are refused by name (found by the property test above).
+    for dtype in ["O", "|O"] {
+        let frame = request(|w| adversarial_array(w, [true; 4], [true; 4], dtype, &[2, 2, 3], false, 12), true);
+        let line = decode_observation(&frame, &cfg()).unwrap_err().to_string();
+        assert!(line.starts_with("bad request") && line.contains("object dtype"), "{dtype}: {line}");
+    }
+}
