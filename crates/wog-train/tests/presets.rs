@@ -6,6 +6,15 @@ mod common;
 use common::*;
 use std::path::{Path, PathBuf};
 
+/// libtorch's random generator is process-wide: a trainer reseeds it every step, so two tests training in parallel
+/// threads perturb each other's random-initialised frozen encoders (seen in CI: a stage-II trainer's frozen encoder
+/// fingerprint differed from stage I's). Every test of this file holds this lock.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Test-sized steps and batch for every run of this file.
 const SMALL: [&str; 2] = ["run.steps=20", "batch.size=4"];
 
@@ -17,6 +26,7 @@ fn changed(before: &[(String, wog_nn::Tensor)], t: &wog_train::Trainer, prefix: 
 
 #[test]
 fn every_preset_trains_what_it_should_and_freezes_the_rest() {
+    let _serial = serial();
     let dir = tmp("presets");
     let s1 = dir.join("stage1");
     let mut t = wog_train::Trainer::new(preset("stage1", &s1, &SMALL), false).unwrap();
@@ -57,6 +67,7 @@ fn every_preset_trains_what_it_should_and_freezes_the_rest() {
 
 #[test]
 fn stage2_without_a_stage1_checkpoint_fails_before_the_first_step() {
+    let _serial = serial();
     let dir = tmp("noinit");
     let e =
         wog_train::Trainer::new(preset("stage2", &dir, &["run.init_from=\"/nonexistent/run\""]), false).err().unwrap();
@@ -95,6 +106,7 @@ fn names_under(vars: &[(String, wog_nn::Tensor)], prefix: &str) -> std::collecti
 
 #[test]
 fn encoder_sets_compose_with_the_stages_and_train_only_their_projections() {
+    let _serial = serial();
     let dir = tmp("encoder-sets");
     for (set, encs) in
         [("dino", vec!["dino"]), ("dino-siglip", vec!["dino", "siglip"]), ("dino-vae", vec!["dino", "vae"])]
@@ -160,6 +172,7 @@ fn encoder_sets_compose_with_the_stages_and_train_only_their_projections() {
 
 #[test]
 fn the_vae_of_dino_vae_sees_the_current_frame_first() {
+    let _serial = serial();
     let dir = tmp("vae-current");
     let c = composed(&dir, "s1-dino-vae", &["stage1.toml", "encoders/dino-vae.toml"], &[]);
     let pc = c.policy_config().unwrap();
@@ -203,6 +216,7 @@ fn fixture_data_root(dir: &Path) -> PathBuf {
 
 #[test]
 fn human_data_strategies_mask_the_action_loss_of_unannotated_videos_only() {
+    let _serial = serial();
     // The presets' mixture paths are relative to the repo root, where `wog train` runs.
     std::env::set_current_dir(repo()).unwrap();
     let dir = tmp("human");
