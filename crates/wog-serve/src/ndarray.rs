@@ -39,8 +39,8 @@ impl Dtype {
         let s = raw;
         let shown = crate::error::one_line(raw, 16);
         let b = s.as_bytes();
-        // numpy also accepts the bare type character ("O"); an object array is refused by name either way.
-        if s == "O" {
+        // An object array is refused by name, with or without numpy's byte-order prefix ("|O", "O").
+        if s.trim_start_matches(['<', '>', '|', '=']).starts_with('O') {
             return Err(format!("object dtype '{shown}' is not supported (arrays must be numeric)"));
         }
         if b.len() < 2 || !s.is_ascii() {
@@ -52,9 +52,6 @@ impl Dtype {
             _ => return Err(format!("dtype '{shown}' has no byte-order prefix ('<', '>' or '|')")),
         };
         let kind = b[1] as char;
-        if kind == 'O' {
-            return Err(format!("object dtype '{shown}' is not supported (arrays must be numeric)"));
-        }
         let size: usize = s[2..]
             .parse()
             .map_err(|_| format!("dtype '{shown}' is not supported (expected bool, int, uint, float32 or float64)"))?;
