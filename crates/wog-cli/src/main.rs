@@ -87,35 +87,7 @@ enum Cmd {
         seed: Option<u64>,
     },
     /// Serve a checkpoint over openpi's websocket + msgpack protocol (the unmodified openpi-client drives it).
-    Serve {
-        #[arg(long)]
-        checkpoint: PathBuf,
-        #[arg(long, default_value_t = 8000)]
-        port: u16,
-        #[arg(long, default_value = "127.0.0.1")]
-        host: String,
-        /// Require `Authorization: Api-Key KEY` on the websocket handshake.
-        #[arg(long)]
-        api_key: Option<String>,
-        /// Fuse up to N requests from different clients into one forward pass.
-        #[arg(long, default_value_t = 1)]
-        max_batch: usize,
-        /// Resize (with padding) images of another size instead of refusing them.
-        #[arg(long)]
-        resize: bool,
-        #[arg(long, default_value = "cpu")]
-        device: String,
-        /// Server seed: request r of connection c samples its noise from seed mix(N, c, r) unless the
-        /// request carries `noise_seed`, so answers never depend on batching.
-        #[arg(long, default_value_t = 0)]
-        noise_seed: u64,
-        /// How long the batcher waits for more requests to fuse (with --max-batch > 1).
-        #[arg(long)]
-        batch_timeout_ms: Option<u64>,
-        /// libtorch intra-op threads (default: OMP_NUM_THREADS, else every core but one).
-        #[arg(long)]
-        threads: Option<usize>,
-    },
+    Serve(serve::ServeArgs),
     /// Inspect or re-compute a LeRobot dataset.
     Dataset {
         #[command(subcommand)]
@@ -222,29 +194,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Act { checkpoint, image, prompt, resize, device, seed } => {
             act::run(&checkpoint, &image, &prompt, resize, &device, seed)
         }
-        Cmd::Serve {
-            checkpoint,
-            port,
-            host,
-            api_key,
-            max_batch,
-            resize,
-            device,
-            noise_seed,
-            batch_timeout_ms,
-            threads,
-        } => serve::run(serve::ServeArgs {
-            checkpoint,
-            host,
-            port,
-            api_key,
-            max_batch,
-            resize,
-            device,
-            noise_seed,
-            batch_timeout_ms,
-            threads,
-        }),
+        Cmd::Serve(args) => serve::run(args),
         Cmd::Dataset { cmd: DatasetCmd::Info { path, json } } => dataset::info(&path, json),
         Cmd::Dataset { cmd: DatasetCmd::Stats { path } } => dataset::stats(&path),
         Cmd::Cache { cmd: CacheCmd::Build { dataset, model, seed, image_key, batch, device } } => {

@@ -123,16 +123,34 @@ impl PolicyBackend for WogBackend {
 }
 
 /// Options of `wog serve`.
+#[derive(clap::Args)]
 pub struct ServeArgs {
+    #[arg(long)]
     pub checkpoint: PathBuf,
-    pub host: String,
+    #[arg(long, default_value_t = 8000)]
     pub port: u16,
+    #[arg(long, default_value = "127.0.0.1")]
+    pub host: String,
+    /// Require `Authorization: Api-Key KEY` on the websocket handshake.
+    #[arg(long)]
     pub api_key: Option<String>,
+    /// Fuse up to N requests from different clients into one forward pass.
+    #[arg(long, default_value_t = 1)]
     pub max_batch: usize,
+    /// Resize (with padding) images of another size instead of refusing them.
+    #[arg(long)]
     pub resize: bool,
+    #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Server seed: request r of connection c samples its noise from seed mix(N, c, r) unless the
+    /// request carries `noise_seed`, so answers never depend on batching.
+    #[arg(long, default_value_t = 0)]
     pub noise_seed: u64,
+    /// How long the batcher waits for more requests to fuse (with --max-batch > 1).
+    #[arg(long)]
     pub batch_timeout_ms: Option<u64>,
+    /// libtorch intra-op threads (default: OMP_NUM_THREADS, else every core but one).
+    #[arg(long)]
     pub threads: Option<usize>,
 }
 
