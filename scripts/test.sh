@@ -5,6 +5,9 @@ root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
 bash scripts/setup.sh
 source scripts/env.sh
+# A test run from a clean clone gains nothing from incremental caches, and they cost ~3 GB of disk.
+export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"
+echo "[test] disk free where target/ goes: $(df -h "${CARGO_TARGET_DIR:-$root}" | awk 'NR==2 {print $4}')"
 echo "[test] cargo test --workspace"
 cargo test --workspace 2>&1
 # Python tests: the Meta-World side (gen_demos, eval through the unmodified openpi client) and wog_client's chunking.
