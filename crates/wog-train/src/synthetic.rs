@@ -1,7 +1,13 @@
-//! A synthetic task whose actions are shown by the future: a dot moves in one of four directions; the
-//! chunk's actions are that direction. The future frames show where the dot goes; the current frame
+//! A synthetic task whose actions are shown by the future: a square "dot" moves in one of four directions;
+//! the chunk's actions are that direction. The future frames show where the dot goes; the current frame
 //! shows a colour cue of the direction only with probability `cue_prob` (so a policy without the
 //! future branch must learn the cue, and the future branch makes the action exact).
+//!
+//! The dot is 13 px on a 32 px frame by default, so it covers several of the frozen encoder's patches. A
+//! 5 px dot sits in about one patch token of 64 (16 per frame × 4 frames): a Q-Former trained from scratch
+//! needs ~1200 steps to find that needle even when supervised directly with the direction label (5 px:
+//! chance at 300 steps; 9 px: 59%; 13 px: 99% by step 250), and through the flow loss stage I then stays at
+//! the unconditional mixture for the test's budget.
 
 use crate::data::{BatchSource, HostBatch};
 use crate::Result;
@@ -26,6 +32,9 @@ pub struct SyntheticConfig {
     /// Pixels the dot moves per step.
     #[serde(default = "speed")]
     pub speed: f32,
+    /// Side of the square dot, in pixels (odd; 13 by default, see the module's documentation).
+    #[serde(default = "dot")]
+    pub dot_size: usize,
     /// Probability that the dot's colour reveals the direction in the current frame.
     #[serde(default = "cue")]
     pub cue_prob: f64,
@@ -51,6 +60,9 @@ fn four() -> usize {
 }
 fn speed() -> f32 {
     0.75
+}
+fn dot() -> usize {
+    13
 }
 fn cue() -> f64 {
     1.0
@@ -86,12 +98,13 @@ impl SyntheticSource {
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed.wrapping_mul(1_000_003) ^ i ^ salt);
         let s = c.image_size as f32;
         let travel = c.speed * (c.num_future * c.future_stride) as f32;
+        let border = (c.dot_size / 2) as f32 + 1.0;
         let dir = rng.gen_range(0..4usize);
         let (dx, dy) = DIRS[dir];
-        // Start where the whole motion stays inside the image (3 px border).
+        // Start where the whole motion stays inside the image (the dot's half-size + 1 px border).
         let start = |rng: &mut ChaCha8Rng, d: f32| {
-            let lo = 3.0 + if d < 0.0 { travel } else { 0.0 };
-            let hi = s - 3.0 - if d > 0.0 { travel } else { 0.0 };
+            let lo = border + if d < 0.0 { travel } else { 0.0 };
+            let hi = s - border - if d > 0.0 { travel } else { 0.0 };
             rng.gen_range(lo..hi.max(lo + 1.0))
         };
         let x0 = start(&mut rng, dx);
@@ -99,12 +112,19 @@ impl SyntheticSource {
         let colour = if rng.gen_bool(c.cue_prob) { COLOURS[dir] } else { NEUTRAL };
         let has_actions = !rng.gen_bool(c.no_action_frac);
         let valid = if rng.gen_bool(c.episode_end_frac) { rng.gen_range(1..=c.horizon) } else { c.horizon };
-        draw_dot(&mut out.images, c.image_size, x0, y0, colour);
+        draw_dot(&mut out.images, c.image_size, c.dot_size, x0, y0, colour);
         if let Some((_, frames)) = out.future_frames.as_mut() {
             for k in 1..=c.num_future {
                 // Past the episode's end the future frame is clamped to the last frame.
                 let steps = (k * c.future_stride).min(valid) as f32;
-                draw_dot(frames, c.image_size, x0 + dx * c.speed * steps, y0 + dy * c.speed * steps, colour);
+                draw_dot(
+                    frames,
+                    c.image_size,
+                    c.dot_size,
+                    x0 + dx * c.speed * steps,
+                    y0 + dy * c.speed * steps,
+                    colour,
+                );
             }
         }
         for h in 0..c.horizon {
@@ -121,13 +141,14 @@ impl SyntheticSource {
     }
 }
 
-/// Appends one S×S×3 frame with a 5×5 dot at (x, y) on a dark background.
-fn draw_dot(buf: &mut Vec<u8>, s: usize, x: f32, y: f32, colour: [u8; 3]) {
+/// Appends one S×S×3 frame with a `dot`×`dot` square at (x, y) on a dark background.
+fn draw_dot(buf: &mut Vec<u8>, s: usize, dot: usize, x: f32, y: f32, colour: [u8; 3]) {
     let start = buf.len();
     buf.resize(start + s * s * 3, 12);
     let (cx, cy) = (x.round() as i64, y.round() as i64);
-    for yy in cy - 2..=cy + 2 {
-        for xx in cx - 2..=cx + 2 {
+    let r = (dot / 2) as i64;
+    for yy in cy - r..=cy + r {
+        for xx in cx - r..=cx + r {
             if (0..s as i64).contains(&xx) && (0..s as i64).contains(&yy) {
                 let o = start + (yy as usize * s + xx as usize) * 3;
                 buf[o..o + 3].copy_from_slice(&colour);

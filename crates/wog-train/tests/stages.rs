@@ -6,18 +6,19 @@ use wog_nn::Tensor;
 #[test]
 fn stage1_then_stage2_train_and_the_policy_acts_from_the_current_frame() {
     let dir = tmp("stages");
-    // Stage I: the flow loss with [z; O^c] falls. Issue 2 asks for tenfold; at this budget (300 steps of
-    // 32, ~1 min) it falls 5-6x and then plateaus near 0.2 (600 steps: 0.19), so the test asserts 4x and
-    // the gap is reported, not hidden. The head alone reaches 0.03 from direct conditions (cond_probe.rs).
+    // Stage I: the flow loss with [z; O^c] falls tenfold (issue 2). The direction is visible only in the future
+    // frames (`cue_prob = 0`), so below the unconditional mixture's floor (0.144, ~8.7x under the first loss)
+    // only a head that reads O^c can go. Measured at this budget (600 steps of 32) over seeds 0/1/2: 51x, 79x,
+    // 41x; at 300 steps the Q-Former had found the dot for seed 0 only (18x, 6.2x, 8.6x).
     let s1 = preset(
         "stage1",
         &dir.join("s1"),
-        &["run.steps=300", "batch.size=32", "optim.lr=2e-3", "run.save_every=0", "data.cue_prob=0.0"],
+        &["run.steps=600", "batch.size=32", "optim.lr=2e-3", "run.save_every=0", "data.cue_prob=0.0"],
     );
     let mut t1 = wog_train::Trainer::new(s1, false).unwrap();
     let r1 = t1.run().unwrap();
     let (first, last) = (mean(&r1.losses[..10]), mean(&r1.losses[r1.losses.len() - 10..]));
-    assert!(first / last >= 4.0, "stage-I loss fell only {first:.4} -> {last:.4}");
+    assert!(first / last >= 10.0, "stage-I loss fell only {first:.4} -> {last:.4} ({:.1}x)", first / last);
 
     // Stage II from the stage-I checkpoint: the future encoder stays bit-identical, the cosine loss falls.
     let s2 = preset(
