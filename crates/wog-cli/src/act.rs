@@ -5,6 +5,14 @@
 use anyhow::Result;
 use std::path::Path;
 
-pub fn run(ckpt: &Path, image: &Path, prompt: &str, resize: bool, device: &str, seed: Option<u64>) -> Result<()> {
-    crate::serve::act(ckpt, image, prompt, resize, device, seed)
+pub fn run(
+    ckpt: &Path,
+    image: &Path,
+    prompt: &str,
+    resize: bool,
+    device: &str,
+    dtype: &str,
+    seed: Option<u64>,
+) -> Result<()> {
+    crate::serve::act(ckpt, image, prompt, resize, device, dtype, seed)
 }

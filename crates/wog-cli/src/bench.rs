@@ -21,12 +21,12 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-fn random_batch(cfg: &PolicyConfig, b: i64, kind: Kind) -> PolicyBatch {
+fn random_batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
     let s = cfg.vlm.image_size;
     let f = cfg.future.num_frames as i64;
     let opts = (Kind::Float, Device::Cpu);
     PolicyBatch {
-        images: Tensor::rand([b, 3, s, s], opts).to_kind(kind),
+        images: Tensor::rand([b, 3, s, s], opts),
         vision_features: None,
         instructions: (0..b).map(|i| format!("pick up the red block number {i} and place it in the bowl")).collect(),
         actions: Tensor::randn([b, cfg.head.horizon, cfg.head.action_dim], opts).clamp(-1.0, 1.0),
@@ -36,7 +36,9 @@ fn random_batch(cfg: &PolicyConfig, b: i64, kind: Kind) -> PolicyBatch {
     }
 }
 
-/// Median ms of one stage-I training step and of one batch-1 chunk inference.
+/// Median ms of one stage-I training step and of one batch-1 chunk inference. `kind` is the compute dtype:
+/// f32, or bf16 by libtorch's autocast from the f32 weights, as `run.dtype = "bf16"` trains and as the
+/// PyTorch reference runs (`torch.autocast("cpu", dtype=torch.bfloat16)`); backward runs outside autocast.
 fn time_ours(cfg: &PolicyConfig, b: i64, steps: usize, kind: Kind) -> Result<(f64, f64)> {
     let policy = Policy::new(cfg, Device::Cpu, 0)?;
     let obj = Objective::stage1();
@@ -45,11 +47,11 @@ fn time_ours(cfg: &PolicyConfig, b: i64, steps: usize, kind: Kind) -> Result<(f6
         wog_nn::io::named_variables(&policy.vs).into_iter().filter(|(_, t)| t.requires_grad()).collect();
     let ocfg: wog_train::optim::OptimConfig = toml::from_str("lr = 1e-4\nweight_decay = 0.0")?;
     let mut opt = wog_train::optim::AdamW::new(&ocfg, params);
-    let batch = random_batch(cfg, b, kind);
+    let batch = random_batch(cfg, b);
     let mut times = Vec::new();
     for i in 0..steps + 2 {
         let t = Instant::now();
-        let out = policy.loss(&batch, &obj)?;
+        let out = wog_nn::autocast::with_autocast(Device::Cpu, kind, || policy.loss(&batch, &obj))??;
         out.total.backward();
         opt.step(1e-4);
         opt.zero_grad();
@@ -61,7 +63,13 @@ fn time_ours(cfg: &PolicyConfig, b: i64, steps: usize, kind: Kind) -> Result<(f6
     let mut inf = Vec::new();
     for i in 0..steps + 2 {
         let t = Instant::now();
-        let _ = policy.act(&img, "pick up the red block and place it in the bowl")?;
+        let chunk = wog_nn::autocast::with_autocast(Device::Cpu, kind, || {
+            policy.act(&img, "pick up the red block and place it in the bowl")
+        })??;
+        anyhow::ensure!(
+            chunk.isfinite().all().int64_value(&[]) == 1,
+            "{kind:?} chunk inference gave a non-finite action"
+        );
         if i >= 2 {
             inf.push(t.elapsed().as_secs_f64() * 1e3);
         }
@@ -82,8 +90,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         wog_nn::get_num_threads()
     );
     let (tb, ib) = match &bf16 {
-        // `Policy::act` takes uint8 frames and computes in the weights' dtype (f32): no bf16 inference path yet.
-        Ok((t, _)) => (format!("{t:.1}"), "n/a (act runs f32)".to_string()),
+        Ok((t, i)) => (format!("{t:.1}"), format!("{i:.1}")),
         Err(e) => (format!("n/a ({e})"), "n/a".into()),
     };
     md += &format!("| wog (tch) | {train32:.1} | {tb} | {inf32:.1} | {ib} |\n");
@@ -98,7 +105,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             train32 / g("train_step_ms", "f32"),
             bf16.as_ref().map(|(t, _)| format!("{:.2}", t / g("train_step_ms", "bf16"))).unwrap_or("n/a".into()),
             inf32 / g("infer_ms", "f32"),
-            "n/a",
+            bf16.as_ref().map(|(_, i)| format!("{:.2}", i / g("infer_ms", "bf16"))).unwrap_or("n/a".into()),
         );
     }
     println!("{md}");

@@ -82,6 +82,9 @@ enum Cmd {
         resize: bool,
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// Inference dtype: f32, or bf16 (autocast), as `wog serve --dtype`.
+        #[arg(long, default_value = "f32")]
+        dtype: String,
         /// Seed of the sampler's initial noise (default: the seed a fresh `wog serve` gives its first request).
         #[arg(long)]
         seed: Option<u64>,
@@ -191,8 +194,8 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Bench { model, batch, steps, torch, out } => {
             bench::run(bench::BenchArgs { model: &model, batch, steps, torch, out: out.as_deref() })
         }
-        Cmd::Act { checkpoint, image, prompt, resize, device, seed } => {
-            act::run(&checkpoint, &image, &prompt, resize, &device, seed)
+        Cmd::Act { checkpoint, image, prompt, resize, device, dtype, seed } => {
+            act::run(&checkpoint, &image, &prompt, resize, &device, &dtype, seed)
         }
         Cmd::Serve(args) => serve::run(args),
         Cmd::Dataset { cmd: DatasetCmd::Info { path, json } } => dataset::info(&path, json),

@@ -18,6 +18,8 @@ pub struct WogBackend {
     policy: Mutex<Policy>,
     norm: Option<ActionNorm>,
     meta: ServerMetadata,
+    /// Compute dtype of inference: f32, or bf16 by libtorch's autocast from the f32 weights (as `run.dtype` trains).
+    compute: Kind,
     /// Forward passes run and observations answered (for tests and the benchmark).
     calls: AtomicUsize,
     rows: AtomicUsize,
@@ -30,8 +32,14 @@ pub fn default_seed() -> u64 {
 }
 
 impl WogBackend {
-    /// Loads `checkpoint` (a checkpoint folder, its `checkpoints/` parent or a run's out_dir) on `device`.
-    pub fn load(checkpoint: &Path, device: &str) -> Result<Self> {
+    /// Loads `checkpoint` (a checkpoint folder, its `checkpoints/` parent or a run's out_dir) on `device`, to
+    /// infer in `dtype` (`f32` or `bf16`).
+    pub fn load(checkpoint: &Path, device: &str, dtype: &str) -> Result<Self> {
+        let compute = match dtype {
+            "f32" => Kind::Float,
+            "bf16" => Kind::BFloat16,
+            other => bail!("--dtype: got `{other}`, expected f32 or bf16"),
+        };
         let device = wog_nn::parse_device(device)?;
         let (policy, ck) = wog_train::load_policy(checkpoint, device)
             .with_context(|| format!("{}: cannot load the checkpoint", checkpoint.display()))?;
@@ -41,7 +49,12 @@ impl WogBackend {
             })?),
             None => None,
         };
-        Ok(Self::from_policy(policy, norm))
+        Ok(Self::from_policy(policy, norm).with_compute(compute))
+    }
+
+    /// Infers in `kind` (f32, or bf16 by autocast).
+    pub fn with_compute(self, kind: Kind) -> Self {
+        Self { compute: kind, ..self }
     }
 
     /// Wraps a policy already in memory (`norm`: how to un-normalise its chunks; `None` leaves them normalised).
@@ -56,7 +69,14 @@ impl WogBackend {
             state_dim: None,
             extras: vec![],
         };
-        Self { policy: Mutex::new(policy), norm, meta, calls: AtomicUsize::new(0), rows: AtomicUsize::new(0) }
+        Self {
+            policy: Mutex::new(policy),
+            norm,
+            meta,
+            compute: Kind::Float,
+            calls: AtomicUsize::new(0),
+            rows: AtomicUsize::new(0),
+        }
     }
 
     /// (forward passes, observations answered) so far: rows / calls is the mean fused batch size.
@@ -90,7 +110,10 @@ impl WogBackend {
         let images = Tensor::from_slice(&pixels).view([obs.len() as i64, s as i64, s as i64, 3]);
         let out = {
             let policy = self.policy.lock().map_err(|_| anyhow::anyhow!("the policy lock is poisoned"))?;
-            policy.act_batch_seeded(&images, &prompts, &seeds)?
+            // Autocast is thread-local: it is switched on here, in the thread that runs the forward pass.
+            wog_nn::autocast::with_autocast(policy.device(), self.compute, || {
+                policy.act_batch_seeded(&images, &prompts, &seeds)
+            })??
         };
         self.calls.fetch_add(1, Ordering::Relaxed);
         self.rows.fetch_add(obs.len(), Ordering::Relaxed);
@@ -142,6 +165,10 @@ pub struct ServeArgs {
     pub resize: bool,
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Inference dtype: f32, or bf16 (libtorch's autocast from the f32 weights; 1.6x faster chunks at the
+    /// Meta-World size on this CPU, BENCHMARKS.md).
+    #[arg(long, default_value = "f32")]
+    pub dtype: String,
     /// Server seed: request r of connection c samples its noise from seed mix(N, c, r) unless the
     /// request carries `noise_seed`, so answers never depend on batching.
     #[arg(long, default_value_t = 0)]
@@ -169,7 +196,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
         wog_nn::set_num_threads(n);
     }
     tracing::info!("libtorch intra-op threads: {}", wog_nn::get_num_threads());
-    let backend = WogBackend::load(&a.checkpoint, &a.device)?;
+    let backend = WogBackend::load(&a.checkpoint, &a.device, &a.dtype)?;
     let meta = backend.metadata();
     let cfg = ServeConfig {
         host: a.host.clone(),
@@ -201,8 +228,16 @@ fn tokio_rt(threads: usize) -> Result<tokio::runtime::Runtime> {
 }
 
 /// `wog act`: one chunk for one image file through the same backend as the server.
-pub fn act(checkpoint: &Path, image: &Path, prompt: &str, resize: bool, device: &str, seed: Option<u64>) -> Result<()> {
-    let backend = WogBackend::load(checkpoint, device)?;
+pub fn act(
+    checkpoint: &Path,
+    image: &Path,
+    prompt: &str,
+    resize: bool,
+    device: &str,
+    dtype: &str,
+    seed: Option<u64>,
+) -> Result<()> {
+    let backend = WogBackend::load(checkpoint, device, dtype)?;
     let s = backend.image_size();
     let img = ImageU8::load(image).map_err(anyhow::Error::msg)?;
     let img = if img.height != s || img.width != s {
@@ -329,5 +364,24 @@ mod tests {
             // Not vacuous: different requests get different chunks.
             assert!(max_diff(&alone[0], &alone[1]) > 1e-3);
         });
+    }
+
+    #[test]
+    fn bf16_inference_runs_in_bf16_and_stays_close_to_f32() {
+        let obs = observations();
+        let f32_chunks = backend().infer(&obs).unwrap();
+        // `backend()` reseeds and perturbs identically, so the two backends hold the same weights.
+        let bf16 = Arc::try_unwrap(backend()).ok().unwrap().with_compute(Kind::BFloat16);
+        let bf16_chunks = bf16.infer(&obs).unwrap();
+        let mut worst: f32 = 0.0;
+        for (i, (a, b)) in f32_chunks.iter().zip(&bf16_chunks).enumerate() {
+            assert!(b.data.iter().all(|v| v.is_finite()), "observation {i}: bf16 chunk is not finite");
+            worst = worst.max(max_diff(a, b));
+        }
+        eprintln!("max |bf16 - f32| over {} chunks = {worst:e}", obs.len());
+        // bf16 keeps 8 bits of mantissa: a relative error of ~0.4% per matmul, through the VLM, the head and 10 Euler
+        // steps on actions of magnitude ~1. Different from f32 at all shows the matmuls really ran in bf16.
+        assert!(worst > 1e-5, "bf16 chunks equal the f32 ones ({worst:e}): autocast did not engage");
+        assert!(worst < 0.1, "bf16 chunks differ from f32 by {worst:e}");
     }
 }

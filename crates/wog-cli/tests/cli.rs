@@ -143,6 +143,16 @@ fn act_prints_a_chunk_for_a_png() {
     );
     let v: serde_json::Value = serde_json::from_str(out.trim()).expect("JSON");
     assert_eq!(v["actions"].as_array().unwrap().len(), 16);
+
+    // bf16 inference (autocast) answers the same shape; an unknown dtype is one line naming the flag.
+    let good = good.to_str().unwrap();
+    let out =
+        ok(wog(&["act", "--checkpoint", ck, "--image", good, "--prompt", "push", "--dtype", "bf16"]), "--dtype bf16");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).expect("JSON");
+    assert_eq!(v["actions"].as_array().unwrap().len(), 16);
+    let bad = wog(&["act", "--checkpoint", ck, "--image", good, "--prompt", "push", "--dtype", "fp8"]);
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("--dtype") && err.contains("fp8"), "error line: {err}");
 }
 
 #[test]
