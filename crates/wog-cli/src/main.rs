@@ -4,7 +4,6 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
-mod act;
 mod bench;
 mod dataset;
 mod launch;
@@ -195,7 +194,7 @@ fn run(cli: Cli) -> Result<()> {
             bench::run(bench::BenchArgs { model: &model, batch, steps, torch, out: out.as_deref() })
         }
         Cmd::Act { checkpoint, image, prompt, resize, device, dtype, seed } => {
-            act::run(&checkpoint, &image, &prompt, resize, &device, &dtype, seed)
+            serve::act(&checkpoint, &image, &prompt, resize, &device, &dtype, seed)
         }
         Cmd::Serve(args) => serve::run(args),
         Cmd::Dataset { cmd: DatasetCmd::Info { path, json } } => dataset::info(&path, json),

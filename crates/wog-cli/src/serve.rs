@@ -227,7 +227,9 @@ fn tokio_rt(threads: usize) -> Result<tokio::runtime::Runtime> {
         .context("cannot start the tokio runtime")
 }
 
-/// `wog act`: one chunk for one image file through the same backend as the server.
+/// `wog act`: one chunk for one image file, printed as JSON, through the same backend as the server, so it is
+/// un-normalised exactly as the server's replies (`"normalised": true` only when the checkpoint has no
+/// `norm_stats.json`).
 pub fn act(
     checkpoint: &Path,
     image: &Path,
