@@ -127,9 +127,11 @@ def offline_table(rows: dict[str, list[dict]], data: Path) -> str:
     lines = ["", f"Held-out losses on {data} (every 2nd episode of demos on the eval layouts; `wog train --eval-only`), "
              "mean ± sd over seeds: flow loss of the head from z alone, flow loss with the true future conditions "
              "[z; O^c] (the stage-I upper bound; meaningful for checkpoints whose Q-Former was trained), and the "
-             "mean and lowest/highest per-query cosine between the predicted and the true O^c.", "",
-             "| checkpoint | flow from z | flow with true O^c | cos(pred, O^c) mean | per-query min / max |",
-             "|---|---|---|---|---|"]
+             "mean and lowest/highest per-query cosine between the predicted and the true O^c, beside the cosine a "
+             "constant predictor (the held-out set's mean O^c) scores.", "",
+             "| checkpoint | flow from z | flow with true O^c | cos(pred, O^c) mean | per-query min / max "
+             "| cos(mean O^c, O^c) |",
+             "|---|---|---|---|---|---|"]
     fmt = lambda xs: (f"{spread(xs)[0]:.4f} ± {spread(xs)[1]:.4f}" if len(xs) > 1 else f"{xs[0]:.4f}") if xs else "-"
     for name, ms in rows.items():
         fz = [m["flow_from_z"] for m in ms]
@@ -137,7 +139,8 @@ def offline_table(rows: dict[str, list[dict]], data: Path) -> str:
         cm = [m["condition_cos_mean"] for m in ms if m.get("condition_cos_mean") is not None]
         pq = [q for m in ms for q in (m.get("condition_cos_per_query") or [])]
         mm = f"{min(pq):.3f} / {max(pq):.3f}" if pq else "-"
-        lines.append(f"| {name} | {fmt(fz)} | {fmt(ff)} | {fmt(cm)} | {mm} |")
+        c0 = [m["condition_cos_of_mean"] for m in ms if m.get("condition_cos_of_mean") is not None]
+        lines.append(f"| {name} | {fmt(fz)} | {fmt(ff)} | {fmt(cm)} | {mm} | {fmt(c0)} |")
     return "\n".join(lines) + "\n"
 
 

@@ -275,10 +275,12 @@ fn train_eval_only_scores_a_checkpoint_on_held_out_data_and_writes_nothing() {
     let args = [&args[..], &["--set", "run.eval_batches=2", "--set", "run.threads=1"]].concat();
     let stdout = ok(wog(&args), "wog train --eval-only");
     let m: serde_json::Value = serde_json::from_str(stdout.trim().lines().last().unwrap()).expect("one JSON line");
-    for key in ["flow_from_z", "flow_with_future", "condition_cos_mean"] {
+    for key in ["flow_from_z", "flow_with_future", "condition_cos_mean", "condition_cos_of_mean"] {
         let v = m[key].as_f64().unwrap_or_else(|| panic!("{key} missing in {m}"));
         assert!(v.is_finite(), "{key} = {v}");
     }
+    let floor = m["condition_cos_of_mean"].as_f64().unwrap();
+    assert!((-1.0..=1.0).contains(&floor), "a cosine: {floor}");
     assert_eq!(m["condition_cos_per_query"].as_array().map(|a| a.len()), Some(16), "{m}");
     // The two flow losses share τ and noise, so they differ only through the conditions.
     assert_ne!(m["flow_from_z"], m["flow_with_future"], "{m}");

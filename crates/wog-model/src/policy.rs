@@ -250,6 +250,22 @@ impl Policy {
         Ok(Tensor::cat(&preds.iter().zip(&targets).map(|(p, t)| cosine_loss(p, t, &ones).1).collect::<Vec<_>>(), 0))
     }
 
+    /// Sums over the batch of each target group's O^c and of its unit vectors, per query: (Σ_b t, Σ_b t/|t|), each
+    /// [num_queries, dim]. Accumulated over a held-out set (and over ranks), they give the cosine that a constant
+    /// predictor — the set's mean target — scores: mean over samples of cos(t, mean t) = (Σ t/|t|)·unit(Σ t) / N.
+    pub fn condition_target_sums(&self, batch: &PolicyBatch) -> Result<Vec<(Tensor, Tensor)>> {
+        let _guard = wog_nn::no_grad_guard();
+        let targets = self.condition_targets(&self.future_features(batch)?)?;
+        Ok(targets
+            .iter()
+            .map(|t| {
+                let t = t.to_kind(Kind::Double);
+                let unit = &t / t.norm_scalaropt_dim(2.0, [-1], true).clamp_min(1e-12);
+                (t.sum_dim_intlist(0, false, Kind::Double), unit.sum_dim_intlist(0, false, Kind::Double))
+            })
+            .collect())
+    }
+
     /// Converts uint8 images [b, H, W, 3] (or one [H, W, 3]) to [b, 3, H, W] in [0, 1], checking the size.
     pub fn prepare_images(&self, images: &Tensor) -> Result<Tensor> {
         let images = if images.dim() == 3 { images.unsqueeze(0) } else { images.shallow_clone() };

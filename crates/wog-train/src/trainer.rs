@@ -296,6 +296,8 @@ impl Trainer {
         let Some(mut held) = self.source.held_out() else { return Ok(json!(null)) };
         let _g = wog_nn::no_grad_guard();
         let (mut flow, mut flow_future, mut cos, mut n) = (0.0, 0.0, None::<Tensor>, 0.0);
+        // Per target group: (Σ t, Σ t/|t|) [queries, dim] over the held-out samples, for the constant predictor's cosine.
+        let (mut sums, mut samples) = (None::<Vec<(Tensor, Tensor)>>, 0.0);
         for i in 0..self.cfg.run.eval_batches.max(1) {
             let hb = held.next_shard(self.cfg.batch.size, self.dp.rank(), self.dp.world())?;
             let batch = hb.to_policy_batch(self.policy.device());
@@ -311,6 +313,12 @@ impl Trainer {
                 let up = self.policy.loss(&batch, &wog_model::Objective::stage1())?;
                 flow_future += f64::try_from(&up.flow).unwrap_or(f64::NAN);
                 let c = self.policy.condition_cosine(&batch)?;
+                let s = self.policy.condition_target_sums(&batch)?;
+                sums = Some(match sums {
+                    Some(acc) => acc.iter().zip(&s).map(|((a, b), (c, d))| (a + c, b + d)).collect(),
+                    None => s,
+                });
+                samples += batch.actions.size()[0] as f64;
                 cos = Some(match cos {
                     Some(a) => a + c,
                     None => c,
@@ -320,24 +328,53 @@ impl Trainer {
         }
         if self.dp.world() > 1 {
             let w = self.dp.world() as f64;
-            let mut v = vec![flow / w, flow_future / w];
+            let mut v = vec![flow / w, flow_future / w, samples];
             if let Some(c) = &cos {
                 v.extend(Vec::<f64>::try_from(&(c.to_kind(Kind::Double) / w)).map_err(wog_nn::NnError::from)?);
+            }
+            let n_cos = v.len() - 3;
+            // The sums are sums: they add over the ranks, unscaled.
+            for (a, b) in sums.iter().flatten() {
+                for t in [a, b] {
+                    v.extend(Vec::<f64>::try_from(&t.flatten(0, -1)).map_err(wog_nn::NnError::from)?);
+                }
             }
             self.dp.sum(&mut v, self.step)?;
             flow = v[0];
             flow_future = v[1];
-            cos = cos.map(|_| Tensor::from_slice(&v[2..]));
+            samples = v[2];
+            cos = cos.map(|_| Tensor::from_slice(&v[3..3 + n_cos]));
+            let mut at = 3 + n_cos;
+            for (a, b) in sums.iter_mut().flatten() {
+                for t in [a, b] {
+                    let k = t.numel();
+                    *t = Tensor::from_slice(&v[at..at + k]).view_as(t);
+                    at += k;
+                }
+            }
         }
         let per_query: Option<Vec<f64>> =
             cos.map(|c| Vec::<f64>::try_from(&(c.to_kind(Kind::Double) / n)).unwrap_or_default());
         let mean = per_query.as_ref().map(|v| v.iter().sum::<f64>() / v.len().max(1) as f64);
         let flow_with_future = per_query.as_ref().map(|_| flow_future / n);
+        // mean over samples and queries of cos(t, mean t) = (Σ t/|t|)·unit(Σ t) / N, per query, then over the queries.
+        let cos_of_mean = sums.map(|groups| {
+            let per_query: Vec<Tensor> = groups
+                .iter()
+                .map(|(sum, unit_sum)| {
+                    let mean_dir = sum / sum.norm_scalaropt_dim(2.0, [-1], true).clamp_min(1e-12);
+                    (unit_sum * mean_dir).sum_dim_intlist(-1, false, Kind::Double) / samples.max(1.0)
+                })
+                .collect();
+            Tensor::cat(&per_query, 0).mean(Kind::Double).double_value(&[])
+        });
         Ok(json!({
             "flow_from_z": flow / n,
             "flow_with_future": flow_with_future,
             "condition_cos_mean": mean,
-            "condition_cos_per_query": per_query
+            "condition_cos_per_query": per_query,
+            // What a constant predictor (the held-out set's mean target) scores: the floor to read the cosine against.
+            "condition_cos_of_mean": cos_of_mean
         }))
     }
 

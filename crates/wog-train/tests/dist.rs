@@ -130,14 +130,16 @@ fn two_ranks_batch_b_give_the_weights_of_one_rank_batch_2b() {
     assert!(l1[5] < l1[0], "the condition loss should fall: {l1:?}");
     // Held-out evaluation: each rank scores its shard of the held-out batches, averaged over the ranks, so
     // the condition cosine (deterministic given samples and weights) is the one-rank value.
-    let evals = |run: &Path| -> Vec<f64> {
+    let evals = |run: &Path, key: &str| -> Vec<f64> {
         let rows = wog_train::metrics::read(&run.join("metrics.jsonl")).unwrap();
-        rows.iter().filter_map(|r| r["eval"]["condition_cos_mean"].as_f64()).collect()
+        rows.iter().filter_map(|r| r["eval"][key].as_f64()).collect()
     };
-    let (e1, e2) = (evals(&one), evals(&two));
-    assert_eq!(e1.len(), 2, "evaluations at steps 3 and 6: {e1:?}");
-    for (a, b) in e1.iter().zip(&e2) {
-        assert!((a - b).abs() <= 1e-5, "held-out condition cosine {e1:?} vs {e2:?}");
+    for key in ["condition_cos_mean", "condition_cos_of_mean"] {
+        let (e1, e2) = (evals(&one, key), evals(&two, key));
+        assert_eq!(e1.len(), 2, "{key}: evaluations at steps 3 and 6: {e1:?}");
+        for (a, b) in e1.iter().zip(&e2) {
+            assert!((a - b).abs() <= 1e-5, "held-out {key} {e1:?} vs {e2:?}");
+        }
     }
     // Positions count global samples: both consumed 6 x 8.
     assert_eq!(state_step(&one), (6, 48));

@@ -36,13 +36,13 @@ def test_success_table_reports_mean_and_sample_sd_over_seeds():
 def test_offline_table_lists_each_checkpoint_with_its_spread():
     rows = {
         "wog": [{"flow_from_z": 0.3, "flow_with_future": 0.5, "condition_cos_mean": 0.8,
-                 "condition_cos_per_query": [0.7, 0.9]},
+                 "condition_cos_per_query": [0.7, 0.9], "condition_cos_of_mean": 0.5},
                 {"flow_from_z": 0.5, "flow_with_future": 0.7, "condition_cos_mean": 0.6,
-                 "condition_cos_per_query": [0.5, 0.65]}],
+                 "condition_cos_per_query": [0.5, 0.65], "condition_cos_of_mean": 0.7}],
         "vanilla": [{"flow_from_z": 0.25, "flow_with_future": None, "condition_cos_mean": None,
                      "condition_cos_per_query": None}],
     }
     md = bench_sim.offline_table(rows, Path("/data/eval"))
     lines = [line for line in md.splitlines() if line.startswith("| ")]
-    assert lines[1] == "| wog | 0.4000 ± 0.1414 | 0.6000 ± 0.1414 | 0.7000 ± 0.1414 | 0.500 / 0.900 |"
-    assert lines[2] == "| vanilla | 0.2500 | - | - | - |"
+    assert lines[1] == "| wog | 0.4000 ± 0.1414 | 0.6000 ± 0.1414 | 0.7000 ± 0.1414 | 0.500 / 0.900 | 0.6000 ± 0.1414 |"
+    assert lines[2] == "| vanilla | 0.2500 | - | - | - | - |"
