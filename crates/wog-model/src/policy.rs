@@ -240,30 +240,29 @@ impl Policy {
         }
     }
 
-    /// Predicted and target conditions for diagnostics: per-token cosine [tokens] over the batch.
-    pub fn condition_cosine(&self, batch: &PolicyBatch) -> Result<Tensor> {
+    /// Predicted and target conditions for diagnostics, from one pass over the batch's future frames:
+    /// - the per-token cosine of prediction and target, averaged over the batch, [tokens] (concatenated over target
+    ///   groups);
+    /// - per target group, the batch sums of the target and of its unit vectors, (Σ_b t, Σ_b t/|t|), each
+    ///   [tokens, dim]. Accumulated over a held-out set (and over ranks), they give the cosine that a constant
+    ///   predictor — the set's mean target — scores: mean over samples of cos(t, mean t) = (Σ t/|t|)·unit(Σ t) / N.
+    pub fn condition_cosine(&self, batch: &PolicyBatch) -> Result<(Tensor, Vec<(Tensor, Tensor)>)> {
         let _guard = wog_nn::no_grad_guard();
         let out = self.vlm_forward(batch)?;
         let targets = self.condition_targets(&self.future_features(batch)?)?;
         let preds = self.predictor.forward(&out.tail);
         let ones = Tensor::ones([batch.actions.size()[0]], (Kind::Float, self.device()));
-        Ok(Tensor::cat(&preds.iter().zip(&targets).map(|(p, t)| cosine_loss(p, t, &ones).1).collect::<Vec<_>>(), 0))
-    }
-
-    /// Sums over the batch of each target group's O^c and of its unit vectors, per query: (Σ_b t, Σ_b t/|t|), each
-    /// [num_queries, dim]. Accumulated over a held-out set (and over ranks), they give the cosine that a constant
-    /// predictor — the set's mean target — scores: mean over samples of cos(t, mean t) = (Σ t/|t|)·unit(Σ t) / N.
-    pub fn condition_target_sums(&self, batch: &PolicyBatch) -> Result<Vec<(Tensor, Tensor)>> {
-        let _guard = wog_nn::no_grad_guard();
-        let targets = self.condition_targets(&self.future_features(batch)?)?;
-        Ok(targets
+        let cos =
+            Tensor::cat(&preds.iter().zip(&targets).map(|(p, t)| cosine_loss(p, t, &ones).1).collect::<Vec<_>>(), 0);
+        let sums = targets
             .iter()
             .map(|t| {
                 let t = t.to_kind(Kind::Double);
                 let unit = &t / t.norm_scalaropt_dim(2.0, [-1], true).clamp_min(1e-12);
                 (t.sum_dim_intlist(0, false, Kind::Double), unit.sum_dim_intlist(0, false, Kind::Double))
             })
-            .collect())
+            .collect();
+        Ok((cos, sums))
     }
 
     /// Converts uint8 images [b, H, W, 3] (or one [H, W, 3]) to [b, 3, H, W] in [0, 1], checking the size.

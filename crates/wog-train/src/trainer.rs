@@ -312,10 +312,9 @@ impl Trainer {
                 wog_nn::manual_seed(batch_seed);
                 let up = self.policy.loss(&batch, &wog_model::Objective::stage1())?;
                 flow_future += f64::try_from(&up.flow).unwrap_or(f64::NAN);
-                let c = self.policy.condition_cosine(&batch)?;
-                let s = self.policy.condition_target_sums(&batch)?;
+                let (c, s) = self.policy.condition_cosine(&batch)?;
                 sums = Some(match sums {
-                    Some(acc) => acc.iter().zip(&s).map(|((a, b), (c, d))| (a + c, b + d)).collect(),
+                    Some(acc) => acc.iter().zip(&s).map(|((sum, unit), (ds, du))| (sum + ds, unit + du)).collect(),
                     None => s,
                 });
                 samples += batch.actions.size()[0] as f64;
