@@ -35,11 +35,8 @@ impl WogBackend {
     /// Loads `checkpoint` (a checkpoint folder, its `checkpoints/` parent or a run's out_dir) on `device`, to
     /// infer in `dtype` (`f32` or `bf16`).
     pub fn load(checkpoint: &Path, device: &str, dtype: &str) -> Result<Self> {
-        let compute = match dtype {
-            "f32" => Kind::Float,
-            "bf16" => Kind::BFloat16,
-            other => bail!("--dtype: got `{other}`, expected f32 or bf16"),
-        };
+        let compute = wog_nn::autocast::compute_kind(dtype)
+            .ok_or_else(|| anyhow::anyhow!("--dtype: got `{dtype}`, expected f32 or bf16"))?;
         let device = wog_nn::parse_device(device)?;
         let (policy, ck) = wog_train::load_policy(checkpoint, device)
             .with_context(|| format!("{}: cannot load the checkpoint", checkpoint.display()))?;

@@ -46,6 +46,15 @@ fn scalar_type(k: Kind) -> Result<i8> {
     }
 }
 
+/// A compute dtype name (`f32`/`float32`, or `bf16`/`bfloat16` for autocast from f32 weights) as its kind; `None`
+/// for anything else (callers name their own option in the error).
+pub fn compute_kind(name: &str) -> Option<Kind> {
+    match crate::parse_kind(name) {
+        Ok(k @ (Kind::Float | Kind::BFloat16)) => Some(k),
+        _ => None,
+    }
+}
+
 /// Autocast to `kind` on `device` while alive (thread-local, like libtorch's); the previous state is
 /// restored on drop and the cast cache is cleared when the outermost guard ends.
 pub struct AutocastGuard {

@@ -56,10 +56,8 @@ pub fn load_weights(policy: &Policy, ckpt: &Checkpoint, strict: bool) -> Result<
 
 /// The compute dtype of `run.dtype`: f32, or bf16 by autocast (f32 master weights either way).
 pub fn compute_kind(dtype: &str) -> Result<Kind> {
-    match wog_nn::parse_kind(dtype) {
-        Ok(k @ (Kind::Float | Kind::BFloat16)) => Ok(k),
-        _ => Err(TrainError::Config(format!("run.dtype: got `{dtype}`, expected f32 or bf16"))),
-    }
+    wog_nn::autocast::compute_kind(dtype)
+        .ok_or_else(|| TrainError::Config(format!("run.dtype: got `{dtype}`, expected f32 or bf16")))
 }
 
 impl Trainer {
