@@ -55,7 +55,9 @@ def connect(host: str, port: int, timeout_s: float, api_key: str | None = None):
             time.sleep(0.5)
 
 
-def run_policy_episode(env, client, instruction, layout, execute, send_env_state, record) -> dict:
+def run_policy_episode(env, client, instruction, layout, execute, send_env_state, record, privileged=False) -> dict:
+    """One closed-loop episode. `privileged`: the server's policy takes the 39-D environment observation as its
+    state (the privileged-state oracle, announced by metadata state_dim == 39): it goes out as observation/state."""
     img, obs = env.reset(layout)
     frames = [img] if record else []
     plan: list[np.ndarray] = []
@@ -64,7 +66,7 @@ def run_policy_episode(env, client, instruction, layout, execute, send_env_state
         if not plan:
             req = {
                 "observation/image": img,
-                "observation/state": simlib.proprio(obs),
+                "observation/state": np.asarray(obs, dtype=np.float32) if privileged else simlib.proprio(obs),
                 "prompt": instruction,
             }
             if send_env_state:
@@ -175,6 +177,9 @@ def main(argv=None) -> int:
         client = connect(args.host, args.port, args.connect_timeout, args.api_key)
         metadata = client.get_server_metadata()
         print(f"connected to ws://{args.host}:{args.port}: {metadata}", flush=True)
+    privileged = metadata.get("state_dim") == simlib.ENV_STATE_DIM
+    if privileged:
+        print("the server's policy takes the 39-D environment observation as its state (privileged oracle)", flush=True)
     policy_name = args.name or ("expert" if args.expert else str(metadata.get("model") or metadata.get("policy") or "server"))
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -204,7 +209,8 @@ def main(argv=None) -> int:
                 if args.expert:
                     ep = run_expert_episode(env, expert, lays[i % len(lays)], record)
                 else:
-                    ep = run_policy_episode(env, client, instruction, lays[i % len(lays)], args.execute, args.send_env_state, record)
+                    ep = run_policy_episode(env, client, instruction, lays[i % len(lays)], args.execute, args.send_env_state,
+                                            record, privileged=privileged)
                 succ.append(ep["success"])
                 steps.append(ep["steps"])
                 queries += ep["queries"]

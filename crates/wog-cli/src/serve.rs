@@ -63,7 +63,7 @@ impl WogBackend {
             action_horizon: policy.cfg.head.horizon as usize,
             norm_key: norm.as_ref().map(|n| n.dataset.clone()),
             image_size: Some((s, s)),
-            state_dim: None,
+            state_dim: policy.cfg.head.state_dim.map(|d| d as usize),
             extras: vec![],
         };
         Self {
@@ -105,11 +105,27 @@ impl WogBackend {
         let seeds: Vec<u64> = obs.iter().map(|o| o.noise_seed.unwrap_or_else(default_seed)).collect();
         let (h, d) = (self.meta.action_horizon, self.meta.action_dim);
         let images = Tensor::from_slice(&pixels).view([obs.len() as i64, s as i64, s as i64, 3]);
+        let state = match self.meta.state_dim {
+            None => None,
+            Some(d) => {
+                let mut v = Vec::with_capacity(obs.len() * d);
+                for (i, o) in obs.iter().enumerate() {
+                    match &o.state {
+                        Some(st) if st.len() == d => v.extend_from_slice(st),
+                        Some(st) => bail!("observation {i}: observation/state has {} values, the model takes {d}", st.len()),
+                        None => bail!("observation {i}: this model needs observation/state ({d} values)"),
+                    }
+                }
+                let norm = self.norm.as_ref().context("a state-input checkpoint needs its norm_stats.json")?;
+                norm.normalise_state(&mut v)?;
+                Some(Tensor::from_slice(&v).view([obs.len() as i64, d as i64]))
+            }
+        };
         let out = {
             let policy = self.policy.lock().map_err(|_| anyhow::anyhow!("the policy lock is poisoned"))?;
             // Autocast is thread-local: it is switched on here, in the thread that runs the forward pass.
             wog_nn::autocast::with_autocast(policy.device(), self.compute, || {
-                policy.act_batch_seeded(&images, &prompts, &seeds)
+                policy.act_batch_seeded(&images, state.as_ref(), &prompts, &seeds)
             })??
         };
         self.calls.fetch_add(1, Ordering::Relaxed);

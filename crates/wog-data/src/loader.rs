@@ -95,6 +95,9 @@ pub struct Batch {
     pub image_features: Vec<f32>,
     /// [B, F]
     pub future_clamped: Vec<bool>,
+    /// [B, state_dim] normalised state inputs (empty unless the sample spec names a `state_key`)
+    pub state: Vec<f32>,
+    pub state_dim: usize,
     /// [B] index of the source dataset
     pub dataset_ids: Vec<usize>,
     /// [B] (episode, t)
@@ -158,6 +161,8 @@ impl Shared {
                 image_features: Vec::new(),
                 feature_shape: src.cache.as_ref().map_or((0, 0), |c| (c.meta.tokens, c.meta.dim)),
                 future_clamped: Vec::new(),
+                state: Vec::new(),
+                state_dim: s.state.len(),
                 dataset_ids: Vec::new(),
                 positions: Vec::new(),
             });
@@ -173,6 +178,15 @@ impl Shared {
                     src.name, s.action_dim, spec.horizon, spec.num_future, o.action_dim, o.horizon, o.num_future
                 )));
             }
+            if s.state.len() != o.state_dim {
+                return Err(input_err(format!(
+                    "{}: state has {} dims, the batch's {}",
+                    src.name,
+                    s.state.len(),
+                    o.state_dim
+                )));
+            }
+            o.state.extend_from_slice(&s.state);
             o.images.extend_from_slice(&s.image.data);
             o.instructions.push(s.instruction);
             o.actions.extend_from_slice(&s.actions);

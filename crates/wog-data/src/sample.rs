@@ -33,6 +33,10 @@ pub struct SampleSpec {
     /// Decode the current frame (false when a feature cache supplies the VLM's features of it: the
     /// sample's `image` is then 0x0).
     pub decode_current: bool,
+    /// Numeric feature given to the policy as its state input at frame t (e.g. `observation.state`,
+    /// the proprioception pi0 / SmolVLA take), normalised with the dataset's stats of it in `norm`'s mode.
+    /// None: the policy sees RGB only (the paper's setting).
+    pub state_key: Option<String>,
 }
 
 impl Default for SampleSpec {
@@ -47,6 +51,7 @@ impl Default for SampleSpec {
             norm: NormMode::BoundsQ99,
             decode_future: true,
             decode_current: true,
+            state_key: None,
         }
     }
 }
@@ -72,6 +77,8 @@ pub struct Sample {
     pub future_clamped: Vec<bool>,
     /// [num_future] frame indices within the episode actually used.
     pub future_frame_idx: Vec<usize>,
+    /// [state_dim] the normalised `state_key` feature at t (empty without one).
+    pub state: Vec<f32>,
 }
 
 impl Sample {
@@ -169,7 +176,12 @@ pub fn build_sample(
         let dim = transform.out_dim(ds.column(&spec.action_key).map_or(0, |c| c.dim));
         (vec![0.0; spec.horizon * dim], vec![false; spec.horizon], dim)
     };
+    let state = match &spec.state_key {
+        Some(key) => state_at(ds, name, episode, t, key, spec.norm)?,
+        None => Vec::new(),
+    };
     Ok(Sample {
+        state,
         dataset: name.to_string(),
         episode,
         t,
@@ -183,4 +195,17 @@ pub fn build_sample(
         future_clamped,
         future_frame_idx,
     })
+}
+
+/// The `key` feature of frame t, normalised with the dataset's own statistics of it (`mode`).
+pub fn state_at(ds: &LeRobotDataset, name: &str, episode: usize, t: usize, key: &str, mode: NormMode) -> Result<Vec<f32>> {
+    let col = ds.column(key).ok_or_else(|| input_err(format!("{name}: no state feature '{key}'")))?;
+    let dim = col.dim;
+    let mut v = ds.episode_values(episode, key)?[t * dim..(t + 1) * dim].to_vec();
+    let stats = ds
+        .stats()
+        .and_then(|s| s.get(key))
+        .ok_or_else(|| input_err(format!("{name}: meta/stats.json has no statistics for state feature '{key}'")))?;
+    normalise(stats, mode, None, &mut v)?;
+    Ok(v)
 }

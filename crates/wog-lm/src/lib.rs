@@ -12,4 +12,4 @@ pub use config::{LlamaConfig, ModelType, RopeScaling};
 pub use error::{LmError, Result};
 pub use llama::{KvCache, LlamaForCausalLM, LlamaModel, LmOutput};
 pub use pretrained::{find_smollm2_gguf, load_gguf, load_hf_dir, PretrainedLm};
-pub use tokenizer::{ByteTokenizer, Tokenizer};
+pub use tokenizer::{ByteTokenizer, Tokenizer, WordTokenizer};

@@ -32,6 +32,53 @@ impl ByteTokenizer {
     }
 }
 
+/// Hashed words, for CPU-size scratch LMs whose instructions are short sentences: text is lower-cased and
+/// split into runs of letters or digits (punctuation dropped); each word is one id, `3 + FNV-1a(word) mod
+/// (vocab_size − 3)`. Ids 0, 1, 2 are `<bos>`, `<eos>`, `<pad>`. "Reach a goal position." is 4 tokens instead of
+/// the byte tokenizer's 22, so the LM's sequence (and its cost) is mostly the image tokens. Two words may
+/// share an id (a hash collision): pick `vocab_size` well above the number of distinct words (the
+/// Meta-World suite has ~40 in 1024 buckets).
+#[derive(Debug, Clone, Copy)]
+pub struct WordTokenizer {
+    pub vocab_size: i64,
+}
+
+impl WordTokenizer {
+    pub const BOS: i64 = 0;
+    pub const EOS: i64 = 1;
+    pub const PAD: i64 = 2;
+    const SPECIALS: i64 = 3;
+
+    /// `vocab_size` must leave room for at least one word bucket after the 3 specials.
+    pub fn new(vocab_size: i64) -> Result<Self> {
+        if vocab_size <= Self::SPECIALS {
+            return Err(LmError::Tokenizer {
+                file: "words".into(),
+                msg: format!("vocab_size {vocab_size}: need more than {} (the specials)", Self::SPECIALS),
+            });
+        }
+        Ok(Self { vocab_size })
+    }
+
+    /// The id of one (already lower-cased) word.
+    pub fn word_id(&self, word: &str) -> i64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in word.bytes() {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+        Self::SPECIALS + (h % (self.vocab_size - Self::SPECIALS) as u64) as i64
+    }
+
+    /// Word ids of `text`, preceded by `<bos>`.
+    pub fn encode(&self, text: &str) -> Vec<i64> {
+        let lower = text.to_lowercase();
+        std::iter::once(Self::BOS)
+            .chain(lower.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).map(|w| self.word_id(w)))
+            .collect()
+    }
+}
+
 /// Any tokenizer a wog language model uses.
 #[derive(Debug, Clone)]
 pub enum Tokenizer {
@@ -192,5 +239,22 @@ impl Tokenizer {
             Tokenizer::Byte(_) => None,
             Tokenizer::Hf { tok, .. } => tok.token_to_id(token).map(|i| i as i64),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::WordTokenizer;
+
+    #[test]
+    fn words_are_one_id_each_case_and_punctuation_insensitive() {
+        let t = WordTokenizer::new(1024).unwrap();
+        let a = t.encode("Reach a goal position.");
+        assert_eq!(a.len(), 5, "<bos> + 4 words: {a:?}");
+        assert_eq!(a[0], WordTokenizer::BOS);
+        assert_eq!(a, t.encode("reach  A goal, position"));
+        assert_ne!(t.word_id("open"), t.word_id("close"));
+        assert!(a[1..].iter().all(|&i| (3..1024).contains(&i)));
+        assert!(WordTokenizer::new(3).is_err());
     }
 }

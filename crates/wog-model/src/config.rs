@@ -35,6 +35,11 @@ pub struct VlmConfig {
     /// Instructions longer than this many tokens are cut (from the end).
     #[serde(default = "default_max_text")]
     pub max_text_tokens: usize,
+    /// Average-pool the towers' square patch grid to `vision_pool × vision_pool` tokens before the
+    /// projector (e.g. DINOv2-S's 9×9 at 128 px → 3×3): the LM's sequence, and its cost, shrink with it.
+    /// Cached features are the tower's full grid and are pooled the same way. None keeps every token.
+    #[serde(default)]
+    pub vision_pool: Option<i64>,
 }
 
 fn default_prompt() -> String {
@@ -93,6 +98,9 @@ pub enum TokenizerSpec {
     /// Bytes + specials, for scratch LMs.
     #[default]
     Bytes,
+    /// Hashed words (one id per word, `wog_lm::WordTokenizer`) over a scratch LM's `vocab_size`: short
+    /// sequences for CPU-size presets.
+    Words,
     /// The tokenizer embedded in the LM's GGUF file (needs `[vlm.lm] source = "gguf"`).
     Gguf,
     /// An HF `tokenizer.json` (the file, or a folder holding it; BOS/EOS from a `tokenizer_config.json` beside it).
@@ -129,6 +137,10 @@ pub struct FutureConfig {
     pub num_frames: usize,
     #[serde(default = "four")]
     pub stride: usize,
+    /// Average-pool each frame's square token grid to `pool × pool` before the Q-Former (the cache keeps
+    /// the full grid). None keeps every token.
+    #[serde(default)]
+    pub pool: Option<i64>,
     pub qformer: QFormerConfig,
 }
 
@@ -190,6 +202,28 @@ pub struct HeadConfig {
     pub sample_steps: usize,
     #[serde(default)]
     pub tau_sampling: TauSampling,
+    /// CogACT's repeated diffusion steps: each training sample's chunk is noised at this many (τ, ε) draws
+    /// per VLM forward, so the head sees more flow targets for the same VLM cost (1: one draw).
+    #[serde(default = "one_i")]
+    pub train_repeats: i64,
+    /// A state input (proprioception, as pi0 / SmolVLA / LeRobot's Meta-World policies take it): one more
+    /// condition token, `state_embedder` (state_dim → hidden), beside z. The data names the feature
+    /// (`data.sample.state_key`); clients send it as `observation/state`. None: RGB only (the paper's policy).
+    #[serde(default)]
+    pub state_dim: Option<i64>,
+    /// Whether the DiT cross-attends z. `false` with a `state_dim` is the privileged-state oracle of
+    /// `configs/train/metaworld/oracle.toml` (a diagnostic: the same head, normalisation and chunk execution,
+    /// acting from the environment state instead of the image).
+    #[serde(default = "yes")]
+    pub condition_on_z: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+fn one_i() -> i64 {
+    1
 }
 
 fn ten() -> usize {
@@ -214,6 +248,9 @@ impl HeadConfig {
             mlp_ratio: 4.0,
             sample_steps: 10,
             tau_sampling: TauSampling::Uniform,
+            train_repeats: 1,
+            state_dim: None,
+            condition_on_z: true,
         })
     }
 }

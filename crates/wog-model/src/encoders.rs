@@ -389,6 +389,16 @@ pub fn lm_config(spec: &LmSpec) -> Result<LlamaConfig> {
 pub fn tokenizer(spec: &TokenizerSpec, lm: &LmSpec) -> Result<TextTokenizer> {
     let tok = match spec {
         TokenizerSpec::Bytes => return Ok(TextTokenizer::Bytes(wog_lm::tokenizer::ByteTokenizer)),
+        TokenizerSpec::Words => {
+            let LmSpec::Scratch { vocab_size, .. } = lm else {
+                return Err(PolicyError::Config(
+                    "vlm.tokenizer: kind = \"words\" hashes words into a scratch LM's vocab_size; give [vlm.lm] source = \"scratch\""
+                        .into(),
+                ));
+            };
+            let t = wog_lm::WordTokenizer::new(*vocab_size).map_err(|e| PolicyError::Config(format!("vlm.tokenizer: {e}")))?;
+            return Ok(TextTokenizer::Words(t));
+        }
         TokenizerSpec::Gguf => {
             let LmSpec::Gguf { path } = lm else {
                 return Err(PolicyError::Config(

@@ -112,7 +112,15 @@ impl FutureEncoder {
                     proj.weight.size()[1]
                 )));
             }
-            let (b, fr, p) = (s[0], s[1], s[2]);
+            let (b, fr) = (s[0], s[1]);
+            let f = match self.cfg.pool {
+                Some(g) => {
+                    let pooled = wog_nn::layers::pool_token_grid(&f.reshape([b * fr, s[2], s[3]]), g)?;
+                    pooled.view([b, fr, -1, s[3]])
+                }
+                None => f.shallow_clone(),
+            };
+            let p = f.size()[2];
             let h = proj.weight.size()[0];
             let x = proj.forward(&f.to_kind(proj.weight.kind()))
                 + spatial_embedding(p, h, f.device()).to_kind(proj.weight.kind()).view([1, 1, p, h])

@@ -99,10 +99,13 @@ pub struct DitHead {
     x_embedder: Linear,
     t_embedder: TimestepEmbedder,
     z_embedder: Linear,
+    /// state_dim -> hidden, when the head takes a state input.
+    state_embedder: Option<Linear>,
     c_embedder: Linear,
     /// [horizon, hidden]
     positional_embedding: Tensor,
-    /// [1 + max condition tokens, hidden]: position/type of each condition token (z first).
+    /// [1 (+1 with a state input) + max condition tokens, hidden]: position/type of each condition token
+    /// (z first, then the state, then O^c).
     cond_embedding: Tensor,
     blocks: Vec<DitBlock>,
     final_norm: LayerNorm,
@@ -120,9 +123,10 @@ impl DitHead {
             x_embedder: Linear::new(&vs / "x_embedder", cfg.action_dim, h, true),
             t_embedder: TimestepEmbedder::new(&vs / "t_embedder", h),
             z_embedder: Linear::new(&vs / "z_embedder", z_dim, h, true),
+            state_embedder: cfg.state_dim.map(|d| Linear::new(&vs / "state_embedder", d, h, true)),
             c_embedder: Linear::new(&vs / "c_embedder", c_dim, h, true),
             positional_embedding: vs.var("positional_embedding", &[cfg.horizon, h], init),
-            cond_embedding: vs.var("cond_embedding", &[1 + max_cond_tokens, h], init),
+            cond_embedding: vs.var("cond_embedding", &[Self::fixed_tokens(cfg) + max_cond_tokens, h], init),
             blocks: (0..cfg.depth)
                 .map(|i| DitBlock::new(&vs / "blocks" / i, h, cfg.num_heads, cfg.mlp_ratio))
                 .collect(),
@@ -138,22 +142,40 @@ impl DitHead {
         Linear::num_params(cfg.action_dim, h, true)
             + TimestepEmbedder::num_params(h)
             + Linear::num_params(z_dim, h, true)
+            + cfg.state_dim.map_or(0, |d| Linear::num_params(d, h, true))
             + Linear::num_params(c_dim, h, true)
-            + (cfg.horizon * h + (1 + max_cond_tokens) * h) as u64
+            + (cfg.horizon * h + (Self::fixed_tokens(cfg) + max_cond_tokens) * h) as u64
             + cfg.depth as u64 * DitBlock::num_params(h, cfg.mlp_ratio)
             + Linear::num_params(h, 2 * h, true)
             + Linear::num_params(h, cfg.action_dim, true)
     }
 
-    /// Embeds the condition tokens. z [b, z_dim], oc [b, n, c_dim] (stage I) -> [b, 1 + n, hidden].
-    pub fn embed_conditions(&self, z: &Tensor, oc: Option<&Tensor>) -> Tensor {
-        let zt = self.z_embedder.forward(z).unsqueeze(1);
-        let tokens = match oc {
-            Some(oc) => Tensor::cat(&[zt, self.c_embedder.forward(oc)], 1),
-            None => zt,
-        };
-        let n = tokens.size()[1];
-        &tokens + self.cond_embedding.narrow(0, 0, n).unsqueeze(0).to_kind(tokens.kind())
+    /// Condition slots before O^c: z and the state token (the embedding table keeps a slot for z even when
+    /// `condition_on_z` is off, so the oracle's checkpoint has the same names and shapes).
+    fn fixed_tokens(cfg: &HeadConfig) -> i64 {
+        1 + cfg.state_dim.is_some() as i64
+    }
+
+    /// Embeds the condition tokens. z [b, z_dim], state [b, state_dim] (a head with `state_dim`),
+    /// oc [b, n, c_dim] (stage I) -> [b, m, hidden]: [z][state][O^c…], z left out when `condition_on_z` is off.
+    pub fn embed_conditions(&self, z: &Tensor, state: Option<&Tensor>, oc: Option<&Tensor>) -> Tensor {
+        let table = self.cond_embedding.unsqueeze(0);
+        let mut parts = Vec::with_capacity(3);
+        if self.cfg.condition_on_z {
+            let t = self.z_embedder.forward(z).unsqueeze(1);
+            parts.push(&t + table.narrow(1, 0, 1).to_kind(t.kind()));
+        }
+        if let (Some(emb), Some(s)) = (&self.state_embedder, state) {
+            let t = emb.forward(&s.to_kind(emb.weight.kind())).unsqueeze(1);
+            parts.push(&t + table.narrow(1, 1, 1).to_kind(t.kind()));
+        }
+        if let Some(oc) = oc {
+            let n = oc.size()[1];
+            let start = Self::fixed_tokens(&self.cfg);
+            let t = self.c_embedder.forward(oc);
+            parts.push(&t + table.narrow(1, start, n).to_kind(t.kind()));
+        }
+        Tensor::cat(&parts, 1)
     }
 
     /// Velocity prediction. x_tau [b, horizon, action_dim], tau [b], cond [b, m, hidden] -> [b, horizon, action_dim]
@@ -170,7 +192,15 @@ impl DitHead {
     /// Rectified-flow loss. actions [b, horizon, action_dim] (normalised), cond [b, m, hidden],
     /// weight [b, horizon] (1 = supervised step: inside the episode and the sample has actions).
     /// Returns the mean squared velocity error over supervised entries (0 when none are).
+    /// With `train_repeats` r > 1 every row is noised at r independent (τ, ε) draws (the batch is tiled r times).
     pub fn flow_loss(&self, actions: &Tensor, cond: &Tensor, weight: &Tensor) -> Tensor {
+        let r = self.cfg.train_repeats.max(1);
+        let (actions, cond, weight) = if r > 1 {
+            (actions.repeat([r, 1, 1]), cond.repeat([r, 1, 1]), weight.repeat([r, 1]))
+        } else {
+            (actions.shallow_clone(), cond.shallow_clone(), weight.shallow_clone())
+        };
+        let (actions, cond, weight) = (&actions, &cond, &weight);
         let b = actions.size()[0];
         let tau = self.sample_tau(b, actions.device());
         let noise = actions.randn_like();

@@ -28,6 +28,8 @@ pub struct PolicyBatch {
     /// [b, tokens, dim]: the VLM tower's features of the current frames, precomputed by its frozen
     /// encoder (the feature cache); used instead of `images` (see [`Policy::check_cached_vision`]).
     pub vision_features: Option<Tensor>,
+    /// [b, head.state_dim]: the normalised state input, for a head configured with `state_dim`.
+    pub state: Option<Tensor>,
     pub instructions: Vec<String>,
     /// [b, horizon, action_dim], normalised.
     pub actions: Tensor,
@@ -114,6 +116,7 @@ impl Policy {
         wog_nn::check_shape("batch.actions", &batch.actions, &[b, h.horizon, h.action_dim]).map_err(input)?;
         wog_nn::check_shape("batch.action_mask", &batch.action_mask, &[b, h.horizon]).map_err(input)?;
         wog_nn::check_shape("batch.has_actions", &batch.has_actions, &[b]).map_err(input)?;
+        self.check_state(batch.state.as_ref(), b)?;
         if batch.instructions.len() as i64 != b {
             return Err(PolicyError::Input(format!(
                 "batch.instructions: got {}, expected {b}",
@@ -138,6 +141,24 @@ impl Policy {
         Ok(())
     }
 
+    /// A state input is given exactly when the head takes one, as [b, state_dim] of finite values.
+    fn check_state(&self, state: Option<&Tensor>, b: i64) -> Result<()> {
+        match (self.cfg.head.state_dim, state) {
+            (None, None) => Ok(()),
+            (Some(d), Some(s)) => {
+                wog_nn::check_shape("state", s, &[b, d]).map_err(input)?;
+                if !bool::try_from(s.isfinite().all()).unwrap_or(false) {
+                    return Err(PolicyError::Input("state: contains NaN or infinite values".into()));
+                }
+                Ok(())
+            }
+            (Some(d), None) => Err(PolicyError::Input(format!(
+                "state: this policy takes a {d}-D state input (head.state_dim); none was given"
+            ))),
+            (None, Some(_)) => Err(PolicyError::Input("state: this policy takes no state input (RGB only)".into())),
+        }
+    }
+
     /// The frozen features of the future frames (no gradient), one [b, frames, tokens, dim] per encoder.
     pub fn future_features(&self, batch: &PolicyBatch) -> Result<Vec<Tensor>> {
         match &batch.future {
@@ -158,7 +179,7 @@ impl Policy {
             (Some(f), true) => Some(self.future.forward(f)?),
             _ => None,
         };
-        let cond = self.head.embed_conditions(&out.z, oc.as_ref());
+        let cond = self.head.embed_conditions(&out.z, batch.state.as_ref(), oc.as_ref());
         let weight = batch.action_mask.to_kind(Kind::Float) * batch.has_actions.to_kind(Kind::Float).unsqueeze(-1);
         let flow = self.head.flow_loss(&batch.actions, &cond, &weight);
         let mut total = &flow * obj.flow_weight;
@@ -279,31 +300,39 @@ impl Policy {
     /// Acts from the current frame only: uint8 [H, W, 3] image + instruction -> [horizon, action_dim]
     /// normalised actions (un-normalise with the checkpoint's stats). Nothing about the future can be passed.
     pub fn act(&self, image: &Tensor, instruction: &str) -> Result<Tensor> {
-        Ok(self.act_batch(image, &[instruction.to_string()])?.squeeze_dim(0))
+        Ok(self.act_batch(image, None, &[instruction.to_string()])?.squeeze_dim(0))
     }
 
     /// Batched [`Policy::act`]: images [b, H, W, 3] uint8 -> [b, horizon, action_dim]. The initial noise comes
     /// from libtorch's process-wide RNG, so a row's answer depends on what ran before it; for answers independent
     /// of the batch and the thread use [`Policy::act_batch_seeded`].
-    pub fn act_batch(&self, images: &Tensor, instructions: &[String]) -> Result<Tensor> {
+    /// `state` [b, state_dim] (normalised) for a head with a state input, else None.
+    pub fn act_batch(&self, images: &Tensor, state: Option<&Tensor>, instructions: &[String]) -> Result<Tensor> {
         let _guard = wog_nn::no_grad_guard();
-        let cond = self.act_conditions(images, instructions)?;
+        let cond = self.act_conditions(images, state, instructions)?;
         Ok(self.head.sample(&cond, self.cfg.head.sample_steps))
     }
 
     /// [`Policy::act`] with the initial noise drawn from `seed` (see [`Policy::action_noise`]): the same image,
     /// instruction and seed give the same chunk. uint8 [H, W, 3] -> [horizon, action_dim].
     pub fn act_seeded(&self, image: &Tensor, instruction: &str, seed: u64) -> Result<Tensor> {
-        Ok(self.act_batch_seeded(image, &[instruction.to_string()], &[seed])?.squeeze_dim(0))
+        Ok(self.act_batch_seeded(image, None, &[instruction.to_string()], &[seed])?.squeeze_dim(0))
     }
 
     /// Batched acting where row i's initial noise is drawn from `seeds[i]` alone (a Rust ChaCha8 stream, not
     /// libtorch's RNG), so each row's answer does not depend on the other rows, the batch size or the thread
     /// (up to float reassociation in batched kernels). images [b, H, W, 3] uint8, `b` instructions and seeds
     /// -> [b, horizon, action_dim] normalised.
-    pub fn act_batch_seeded(&self, images: &Tensor, instructions: &[String], seeds: &[u64]) -> Result<Tensor> {
+    /// `state` [b, state_dim] normalised, for a head with a state input (else None).
+    pub fn act_batch_seeded(
+        &self,
+        images: &Tensor,
+        state: Option<&Tensor>,
+        instructions: &[String],
+        seeds: &[u64],
+    ) -> Result<Tensor> {
         let _guard = wog_nn::no_grad_guard();
-        let cond = self.act_conditions(images, instructions)?;
+        let cond = self.act_conditions(images, state, instructions)?;
         let b = cond.size()[0];
         if seeds.len() as i64 != b {
             return Err(PolicyError::Input(format!("seeds: got {}, expected one per image ({b})", seeds.len())));
@@ -332,11 +361,14 @@ impl Policy {
         Tensor::from_slice(&v).view([h, d])
     }
 
-    /// The DiT's conditions for acting: images [b, H, W, 3] uint8 + b instructions -> [b, 1, hidden].
-    fn act_conditions(&self, images: &Tensor, instructions: &[String]) -> Result<Tensor> {
+    /// The DiT's conditions for acting: images [b, H, W, 3] uint8 + b instructions (+ state) -> [b, m, hidden].
+    fn act_conditions(&self, images: &Tensor, state: Option<&Tensor>, instructions: &[String]) -> Result<Tensor> {
         let images = self.prepare_images(images)?;
+        let b = images.size()[0];
+        self.check_state(state, b)?;
         let out = self.vlm.forward(&images, instructions, self.cfg.predictor.last_k)?;
-        Ok(self.head.embed_conditions(&out.z, None))
+        let state = state.map(|s| s.to_device(self.device()).to_kind(Kind::Float));
+        Ok(self.head.embed_conditions(&out.z, state.as_ref(), None))
     }
 
     /// Parameter count of the trainable store (allocated).

@@ -19,6 +19,7 @@ use wog_vision::VisionEncoder;
 #[derive(Debug, Clone)]
 pub enum TextTokenizer {
     Bytes(wog_lm::tokenizer::ByteTokenizer),
+    Words(wog_lm::WordTokenizer),
     /// A real LM tokenizer (HF `tokenizer.json` or the one embedded in a GGUF). `adds_bos`: its encodings
     /// start with BOS, which [`TextTokenizer::encode`] strips and the prompt puts back first.
     Lm {
@@ -38,6 +39,7 @@ impl TextTokenizer {
     pub fn vocab_size(&self) -> usize {
         match self {
             TextTokenizer::Bytes(_) => wog_lm::tokenizer::ByteTokenizer::VOCAB_SIZE as usize,
+            TextTokenizer::Words(t) => t.vocab_size as usize,
             TextTokenizer::Lm { tok, .. } => tok.vocab_size() as usize,
         }
     }
@@ -45,6 +47,7 @@ impl TextTokenizer {
     pub fn encode(&self, text: &str) -> std::result::Result<Vec<i64>, String> {
         match self {
             TextTokenizer::Bytes(t) => Ok(t.encode(text)[1..].to_vec()),
+            TextTokenizer::Words(t) => Ok(t.encode(text)[1..].to_vec()),
             TextTokenizer::Lm { tok, adds_bos } => {
                 let ids = tok.encode(text).map_err(|e| e.to_string())?;
                 let strip = *adds_bos && !ids.is_empty() && ids.first().copied() == tok.bos_id();
@@ -56,6 +59,7 @@ impl TextTokenizer {
     pub fn bos_id(&self) -> Option<i64> {
         match self {
             TextTokenizer::Bytes(_) => Some(wog_lm::tokenizer::ByteTokenizer::BOS),
+            TextTokenizer::Words(_) => Some(wog_lm::WordTokenizer::BOS),
             TextTokenizer::Lm { tok, adds_bos } => tok.bos_id().filter(|_| *adds_bos),
         }
     }
@@ -209,7 +213,11 @@ impl Vlm {
                 instructions.len()
             )));
         }
-        let img = self.projector.forward(features);
+        let features = match self.cfg.vision_pool {
+            Some(g) => wog_nn::layers::pool_token_grid(features, g)?,
+            None => features.shallow_clone(),
+        };
+        let img = self.projector.forward(&features);
         let p = img.size()[1];
         let device = img.device();
         let ids: Vec<Vec<i64>> = instructions.iter().map(|s| self.prompt_ids(s)).collect::<Result<_>>()?;

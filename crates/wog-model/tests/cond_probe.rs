@@ -17,6 +17,9 @@ fn the_head_follows_its_conditions() {
         mlp_ratio: 4.0,
         sample_steps: 10,
         tau_sampling: TauSampling::Uniform,
+        train_repeats: 1,
+        state_dim: None,
+        condition_on_z: true,
     };
     let vs = VarStore::new(Device::Cpu);
     let head = DitHead::new(vs.root(), &cfg, 4, 32, 0);
@@ -27,7 +30,7 @@ fn the_head_follows_its_conditions() {
         let k = Tensor::randint(4, [64], (Kind::Int64, Device::Cpu));
         let z = Tensor::eye(4, (Kind::Float, Device::Cpu)).index_select(0, &k);
         let a = dirs.index_select(0, &k).unsqueeze(1).expand([64, 16, 2], false).contiguous();
-        let cond = head.embed_conditions(&z, None);
+        let cond = head.embed_conditions(&z, None, None);
         let loss = head.flow_loss(&a, &cond, &Tensor::ones([64, 16], (Kind::Float, Device::Cpu)));
         opt.zero_grad();
         loss.backward();

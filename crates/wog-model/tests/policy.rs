@@ -14,6 +14,7 @@ fn batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
     PolicyBatch {
         images: Tensor::rand([b, 3, s, s], o),
         vision_features: None,
+        state: None,
         instructions: (0..b).map(|i| format!("task number {i}")).collect(),
         actions: Tensor::rand([b, 16, cfg.head.action_dim], o) * 2.0 - 1.0,
         action_mask: Tensor::ones([b, 16], o),
@@ -38,7 +39,7 @@ fn every_module_has_the_documented_shapes() {
     assert_eq!(feats[0].size(), vec![3, 4, 16, 32], "dino-tiny: 4 frames × 4×4 patches × 32");
     let oc = p.future.forward(&feats).unwrap();
     assert_eq!(oc.size(), vec![3, 16, 32], "O^c is N×D = 16×32");
-    let cond = p.head.embed_conditions(&out.z, Some(&oc));
+    let cond = p.head.embed_conditions(&out.z, None, Some(&oc));
     assert_eq!(cond.size(), vec![3, 17, 64], "[z; O^c]");
     let v = p.head.velocity(&b.actions, &Tensor::rand([3], (Kind::Float, Device::Cpu)), &cond);
     assert_eq!(v.size(), vec![3, 16, 2]);

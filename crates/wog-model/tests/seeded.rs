@@ -55,7 +55,7 @@ fn batching_does_not_change_any_rows_answer() {
         })
         .collect();
     assert_eq!(single[0].size(), vec![16, 2]);
-    let batched = p.act_batch_seeded(&imgs, &prompts, &seeds).unwrap();
+    let batched = p.act_batch_seeded(&imgs, None, &prompts, &seeds).unwrap();
     assert_eq!(batched.size(), vec![4, 16, 2]);
     for (i, s) in single.iter().enumerate() {
         let d = max_diff(&batched.get(i as i64), s);
@@ -67,6 +67,7 @@ fn batching_does_not_change_any_rows_answer() {
     let mixed = p
         .act_batch_seeded(
             &imgs.index_select(0, &idx),
+            None,
             &[prompts[2].clone(), prompts[1].clone(), prompts[0].clone()],
             &[33, 999, 11],
         )
@@ -102,6 +103,6 @@ fn action_noise_is_a_fixed_standard_normal_stream() {
 #[test]
 fn seed_count_must_match_the_batch() {
     let p = policy();
-    let e = p.act_batch_seeded(&images(2), &["a".into(), "b".into()], &[1]).unwrap_err().to_string();
+    let e = p.act_batch_seeded(&images(2), None, &["a".into(), "b".into()], &[1]).unwrap_err().to_string();
     assert!(e.contains("seeds: got 1, expected one per image (2)"), "{e}");
 }

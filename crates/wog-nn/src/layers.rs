@@ -200,3 +200,26 @@ pub fn sinusoidal_embedding(t: &Tensor, dim: i64, max_period: f64) -> Tensor {
         emb
     }
 }
+
+/// Average-pools a square grid of tokens to `out × out` (adaptive bins, as `torch.nn.AdaptiveAvgPool2d`):
+/// `x` [batch, g·g, dim] -> [batch, out·out, dim], row-major like the input. A grid already at (or
+/// under) `out × out` is returned as it is.
+pub fn pool_token_grid(x: &Tensor, out: i64) -> crate::Result<Tensor> {
+    let s = x.size();
+    if s.len() != 3 {
+        return Err(crate::NnError::Shape(format!("pool_token_grid: got shape {s:?}, expected [batch, tokens, dim]")));
+    }
+    let (b, p, d) = (s[0], s[1], s[2]);
+    let g = (p as f64).sqrt().round() as i64;
+    if g * g != p {
+        return Err(crate::NnError::Shape(format!("pool_token_grid: {p} tokens are not a square grid")));
+    }
+    if out <= 0 {
+        return Err(crate::NnError::Shape(format!("pool_token_grid: output grid {out} must be ≥ 1")));
+    }
+    if g <= out {
+        return Ok(x.shallow_clone());
+    }
+    let grid = x.transpose(1, 2).reshape([b, d, g, g]);
+    Ok(grid.adaptive_avg_pool2d([out, out]).reshape([b, d, out * out]).transpose(1, 2))
+}

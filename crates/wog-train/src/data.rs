@@ -40,6 +40,9 @@ pub struct HostBatch {
     pub future_features: Option<(usize, usize, usize, Vec<f32>)>,
     /// (tokens, dim, [b, tokens, dim]): cached frozen features of the current frame for the VLM's tower.
     pub image_features: Option<(usize, usize, Vec<f32>)>,
+    /// [b, state_dim]: the normalised state input (empty, state_dim 0, when the data names no `state_key`).
+    pub state: Vec<f32>,
+    pub state_dim: usize,
     /// Dataset index of every sample (for per-dataset loss shares).
     pub dataset: Vec<usize>,
 }
@@ -67,9 +70,12 @@ impl HostBatch {
             .image_features
             .as_ref()
             .map(|(t, d, data)| Tensor::from_slice(data).view([b, *t as i64, *d as i64]).to_device(device));
+        let state = (self.state_dim > 0)
+            .then(|| Tensor::from_slice(&self.state).view([b, self.state_dim as i64]).to_device(device));
         PolicyBatch {
             images,
             vision_features,
+            state,
             instructions: self.instructions.clone(),
             actions: Tensor::from_slice(&self.actions)
                 .view([b, self.horizon as i64, self.action_dim as i64])

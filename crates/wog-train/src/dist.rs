@@ -184,6 +184,7 @@ impl HostBatch {
             future_frames: self.future_frames.as_ref().map(|(f, d)| (*f, cut(d))),
             future_features: self.future_features.as_ref().map(|(f, t, d, v)| (*f, *t, *d, cutf(v))),
             image_features: self.image_features.as_ref().map(|(t, d, v)| (*t, *d, cutf(v))),
+            state: cutf(&self.state),
             dataset: self.dataset[start..start + len].to_vec(),
             ..self.clone()
         }

@@ -45,12 +45,29 @@ pub struct ActionNorm {
     pub action_key: String,
     pub mode: NormMode,
     pub stats: FeatureStats,
+    /// The state input's feature and statistics, for a policy trained with `data.sample.state_key`
+    /// (absent in RGB-only checkpoints, which read as before).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state: Option<StateNorm>,
+}
+
+/// How a checkpoint's state input was normalised (same mode as its actions).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct StateNorm {
+    pub key: String,
+    pub stats: FeatureStats,
 }
 
 impl ActionNorm {
     /// Un-normalises rows of actions in place.
     pub fn unnormalise(&self, x: &mut [f32]) -> Result<()> {
         wog_data::norm::unnormalise(&self.stats, self.mode, None, x).map_err(|e| TrainError::Data(e.to_string()))
+    }
+
+    /// Normalises rows of raw state inputs in place, as training did.
+    pub fn normalise_state(&self, x: &mut [f32]) -> Result<()> {
+        let s = self.state.as_ref().ok_or_else(|| TrainError::Data("this checkpoint has no state input".into()))?;
+        wog_data::norm::normalise(&s.stats, self.mode, None, x).map_err(|e| TrainError::Data(e.to_string()))
     }
 }
 
@@ -196,6 +213,8 @@ impl BatchSource for LerobotSource {
             future_frames,
             future_features,
             image_features,
+            state: b.state,
+            state_dim: b.state_dim,
             dataset: b.dataset_ids,
         })
     }
@@ -222,11 +241,15 @@ impl BatchSource for LerobotSource {
 
     fn norm_stats_json(&self) -> Option<String> {
         let s = self.loader.sources().iter().find(|s| s.stats.is_some())?;
+        let state = s.spec.state_key.as_ref().and_then(|k| {
+            Some(StateNorm { key: k.clone(), stats: s.dataset.stats()?.get(k)?.clone() })
+        });
         let n = ActionNorm {
             dataset: s.name.clone(),
             action_key: s.spec.action_key.clone(),
             mode: s.spec.norm,
             stats: s.stats.clone()?,
+            state,
         };
         serde_json::to_string_pretty(&n).ok()
     }

@@ -174,6 +174,8 @@ impl BatchSource for SyntheticSource {
             future_frames: Some((c.num_future, Vec::new())),
             future_features: None,
             image_features: None,
+            state: Vec::new(),
+            state_dim: 0,
             dataset: Vec::with_capacity(size),
         };
         for _ in 0..size {
