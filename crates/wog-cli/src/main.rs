@@ -90,6 +90,24 @@ enum Cmd {
     },
     /// Serve a checkpoint over openpi's websocket + msgpack protocol (the unmodified openpi-client drives it).
     Serve(serve::ServeArgs),
+    /// Diagnostics of a checkpoint on held-out demonstrations (feature cache built): ridge probes from z, the
+    /// pooled frozen features and a constant to the environment state (R² per target), and the open-loop
+    /// action error of seeded chunks against the expert's, beside the dataset-mean chunk.
+    Probe {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// A LeRobot dataset with `observation.environment_state` (e.g. gen_demos.py --seed 1 --eval-seed 99).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Probe every n-th frame of each episode.
+        #[arg(long, default_value_t = 2)]
+        every: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Inspect or re-compute a LeRobot dataset.
     Dataset {
         #[command(subcommand)]
@@ -197,6 +215,20 @@ fn run(cli: Cli) -> Result<()> {
             serve::act(&checkpoint, &image, &prompt, resize, &device, &dtype, seed)
         }
         Cmd::Serve(args) => serve::run(args),
+        Cmd::Probe { checkpoint, dataset, every, seed, json } => {
+            let (policy, ck) = wog_train::load_policy(&checkpoint, wog_nn::Device::Cpu)?;
+            let norm = match ck.read_text("norm_stats.json")? {
+                Some(t) => Some(serde_json::from_str::<wog_train::lerobot::ActionNorm>(&t)?),
+                None => None,
+            };
+            let targets = wog_train::probe::metaworld_targets();
+            let r = wog_train::probe::run(&policy, norm.as_ref(), &dataset, &targets, every, seed)?;
+            print!("{}", wog_train::probe::markdown(&r));
+            if let Some(p) = json {
+                std::fs::write(&p, serde_json::to_string_pretty(&r)?)?;
+            }
+            Ok(())
+        }
         Cmd::Dataset { cmd: DatasetCmd::Info { path, json } } => dataset::info(&path, json),
         Cmd::Dataset { cmd: DatasetCmd::Stats { path } } => dataset::stats(&path),
         Cmd::Cache { cmd: CacheCmd::Build { dataset, model, seed, image_key, batch, device } } => {

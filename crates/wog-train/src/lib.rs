@@ -7,6 +7,7 @@ pub mod dist;
 pub mod lerobot;
 pub mod metrics;
 pub mod optim;
+pub mod probe;
 pub mod synthetic;
 pub mod trainer;
 
