@@ -116,7 +116,8 @@ fn bucket_mb() -> f64 {
     25.0
 }
 
-/// EMA of the action head's parameters.
+/// EMA of every trained parameter (`decay` per optimizer step); checkpoints keep it beside the raw weights
+/// (resume continues both) and inference (`load_policy`: serve, act, probe) acts with it.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EmaConfig {

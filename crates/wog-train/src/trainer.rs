@@ -95,6 +95,7 @@ impl Trainer {
         tracing::info!("{} parameters, {trainable} trainable tensors", policy.num_params());
         let mut dp = dp;
         dp.prepare(&params)?;
+        let trained: std::collections::HashSet<String> = params.iter().map(|(n, _)| n.clone()).collect();
         let optim = Optimizer::new(&cfg.optim, params, &dp, cfg.batch.zero1);
         let key = policy.frozen.cache_key();
         // A source's batch is the global micro-batch; each rank takes its shard of it (`next_shard`).
@@ -114,8 +115,9 @@ impl Trainer {
             ));
         }
         source.seek(0)?;
+        // The EMA shadows every parameter this objective trains (frozen ones equal their EMA anyway).
         let ema = cfg.ema.as_ref().map(|_| {
-            wog_nn::params::snapshot(&policy.vs).into_iter().filter(|(n, _)| n.starts_with("head.")).collect()
+            wog_nn::params::snapshot(&policy.vs).into_iter().filter(|(n, _)| trained.contains(n)).collect()
         });
         let mut t = Self { cfg, model_cfg, policy, optim, dp, source, ema, step: 0, resumed_from: None };
         if resume {
@@ -412,5 +414,24 @@ pub fn load_policy(path: &Path, device: wog_nn::Device) -> Result<(Policy, Check
     let cfg = PolicyConfig::from_toml(&text, &ck.dir.join("policy.toml").display().to_string())?;
     let policy = Policy::new(&cfg, device, ck.state.seed)?;
     load_weights(&policy, &ck, true)?;
+    apply_ema(&policy, &ck)?;
     Ok((policy, ck))
+}
+
+/// A checkpoint trained with `[ema]` acts with the EMA weights (stored as `ema.<name>` in its optimizer file);
+/// returns how many tensors were replaced (0 without an EMA).
+pub fn apply_ema(policy: &Policy, ck: &Checkpoint) -> Result<usize> {
+    let opt = ck.optimizer()?;
+    let vars = policy.vs.variables();
+    let _g = wog_nn::no_grad_guard();
+    let mut n = 0;
+    for name in opt.names() {
+        let Some(target) = name.strip_prefix("ema.") else { continue };
+        if let Some(v) = vars.get(target) {
+            let t = opt.get(&name)?;
+            v.shallow_clone().copy_(&t.to_device(v.device()).to_kind(v.kind()));
+            n += 1;
+        }
+    }
+    Ok(n)
 }
