@@ -47,6 +47,11 @@ METAWORLD = [
     ("metaworld/no-cotrain", ["metaworld/no-cotrain.toml"], "metaworld/wog-stage1"),
     ("metaworld/vanilla", ["metaworld/vanilla.toml"], None),
 ]
+# Issue 12: the same four variants on the earlier Meta-World preset (issue 7's model, batch 32, 300-step recipe),
+# measured in the same run as the fast preset that is now the default: `metaworld-v1/*` rows.
+V1_SETS = ['model="configs/models/metaworld-cpu.toml"', "batch.size=32"]
+METAWORLD_V1 = [(label.replace("metaworld/", "metaworld-v1/"), parents,
+                 init.replace("metaworld/", "metaworld-v1/") if init else None) for label, parents, init in METAWORLD]
 MIXTURES = ["oxe_wog", "oxe_wog_human", "oxe_wog_human_annotated", "oxe_wog_human_va"]
 
 
@@ -79,8 +84,10 @@ def run_one(args, work: Path, label: str, parents, init: Path | None, dtype: str
         "run.log_every=1",
         f"run.threads={args.threads}",
     ]
-    if label.startswith("metaworld/"):
+    if label.startswith("metaworld"):
         sets.append(f'data.dataset="{args.metaworld}"')
+    if label.startswith("metaworld-v1/"):
+        sets += V1_SETS
     else:
         sets.append(f"batch.size={args.batch}")
     if init is not None:
@@ -135,7 +142,7 @@ def main():
     results = []
     for dtype in args.dtypes.split(","):
         runs = {}
-        for label, parents, init in PRESETS + (METAWORLD if args.metaworld else []):
+        for label, parents, init in PRESETS + (METAWORLD_V1 + METAWORLD if args.metaworld else []):
             if only and label not in only:
                 continue
             init_dir = runs.get(init) if init else None

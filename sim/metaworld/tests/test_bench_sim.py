@@ -9,7 +9,9 @@ import bench_sim  # noqa: E402
 
 
 def result(rates: dict[str, float]) -> dict:
-    return {"conditions": {"none": {"tasks": {t: {"rate": r} for t, r in rates.items()}}}}
+    """Two episodes per task: rate 0.5 is one success then one failure."""
+    per = {0.0: [False, False], 0.5: [True, False], 1.0: [True, True]}
+    return {"conditions": {"none": {"tasks": {t: {"rate": r, "per_episode": per[r]} for t, r in rates.items()}}}}
 
 
 def test_success_table_reports_mean_and_sample_sd_over_seeds():
@@ -25,12 +27,20 @@ def test_success_table_reports_mean_and_sample_sd_over_seeds():
         },
     }
     md = bench_sim.tables(summary, tasks, ["none"])
-    rows = {line.split("|")[1].strip(): line for line in md.splitlines() if line.startswith("| ")}
+    rows = {}
+    for line in md.splitlines():
+        if line.startswith("| "):
+            rows.setdefault(line.split("|")[1].strip(), line)  # the per-task table comes first
     # reach: 0, 50, 100 -> mean 50, sample sd 50; push: 50 x3 -> 50 ± 0; averages 25, 50, 75 -> 50 ± 25.
     assert "| vanilla | 50 ± 50 | 50 ± 0 | **50.0 ± 25.0** |" == rows["vanilla"]
     assert "| expert | 100 | 100 | **100.0** |" == rows["expert"]
     assert "wog" not in rows
     assert "vanilla 2.0" in md  # minutes of training, mean over seeds
+    # The suite averages with bootstrap intervals: the expert is 100 with no spread; vanilla 50 inside its interval.
+    assert "| expert | 100.0 [100.0, 100.0] (n=4) |" in md
+    van = next(line for line in md.splitlines() if line.startswith("| vanilla | 50.0 ["))
+    lo, hi = (float(x) for x in van.split("[")[1].split("]")[0].split(","))
+    assert lo < 50 < hi
 
 
 def test_offline_table_lists_each_checkpoint_with_its_spread():
