@@ -13,7 +13,7 @@ export MUJOCO_GL=egl
 tasks="${WOG_MAIN_TASKS:-reach-v3,button-press-topdown-v3}"
 episodes="${WOG_MAIN_EPISODES:-20}"
 steps="${WOG_MAIN_STEPS:-300}"
-out=runs/main
+out="${WOG_MAIN_OUT:-runs/main}"  # the test command's smoke run uses a folder under target/, never runs/main
 mkdir -p "$out"
 
 if [ -n "${WOG_BIN:-}" ]; then
@@ -25,6 +25,9 @@ else
 fi
 
 echo "[main] demonstrations: $tasks x $episodes (train layouts: MT1 seed 0)"
+if [ -e "$out/stage2" ] || [ -e "$out/data" ]; then
+  echo "[main] $out holds an earlier main-job run: replacing its data, stage1, stage2 and eval (set WOG_MAIN_OUT to keep it)"
+fi
 rm -rf "$out/data" "$out/stage1" "$out/stage2" "$out/eval"
 .venvs/sim/bin/python sim/metaworld/gen_demos.py --tasks "$tasks" --episodes "$episodes" --out "$out/data" --no-progress
 "$wog" dataset info "$out/data"

@@ -19,4 +19,17 @@ PYTHONPATH=python MUJOCO_GL=egl .venvs/sim/bin/python -m pytest sim/metaworld/te
 echo "[test] main-job smoke: scripts/main.sh at a tiny budget"
 # It reuses the wog binary that cargo test built for wog-cli's tests: `cargo build -p wog-cli` alone resolves other
 # dependency features and would rebuild arrow, image, ... (about 3 minutes on 2 cores).
-WOG_BIN="${CARGO_TARGET_DIR:-$root/target}/debug/wog" WOG_NO_PROGRESS=1 WOG_MAIN_EPISODES=2 WOG_MAIN_STEPS=30 WOG_MAIN_EVAL_EPISODES=1 bash scripts/main.sh
+# It runs in a folder of its own under target/ and must leave a user's runs/main alone: a marker file placed
+# there before (in a run folder this test creates if there is none) has to survive it.
+smoke="${CARGO_TARGET_DIR:-$root/target}/main-smoke"
+mkdir -p runs/main
+marker="runs/main/.test-marker-$$"
+touch "$marker"
+WOG_MAIN_OUT="$smoke" WOG_BIN="${CARGO_TARGET_DIR:-$root/target}/debug/wog" WOG_NO_PROGRESS=1 WOG_MAIN_EPISODES=2 WOG_MAIN_STEPS=30 WOG_MAIN_EVAL_EPISODES=1 bash scripts/main.sh
+if [ ! -f "$marker" ]; then
+  echo "[test] FAILED: the main-job smoke test touched runs/main (the marker $marker is gone)" >&2
+  exit 1
+fi
+rm -f "$marker"
+rmdir runs/main 2>/dev/null || true
+echo "[test] the main-job smoke ran in $smoke and left runs/main alone"
