@@ -85,11 +85,11 @@ def run_one(args, work: Path, label: str, parents, init: Path | None, dtype: str
         f"run.threads={args.threads}",
     ]
     if label.startswith("metaworld"):
-        sets.append(f'data.dataset="{args.metaworld}"')
-    if label.startswith("metaworld-v1/"):
-        sets += V1_SETS
+        sets.append(f'data.dataset="{args.metaworld}"')  # the preset's own batch (32)
     else:
         sets.append(f"batch.size={args.batch}")
+    if label.startswith("metaworld-v1/"):
+        sets += V1_SETS
     if init is not None:
         sets.append(f'run.init_from="{init}"')
     if label.startswith("human/"):
@@ -121,6 +121,40 @@ def run_one(args, work: Path, label: str, parents, init: Path | None, dtype: str
     }
 
 
+def matmul_peak(python: str, threads: int) -> dict[str, float]:
+    """torch's f32 and bf16 square-matmul GFLOP/s (best of n = 256, 512, 1024) at `threads`, in a child process
+    of the same run, so the achieved fraction below is against this CPU's own peak."""
+    code = f"""
+import json, time, torch
+torch.set_num_threads({threads})
+out = {{}}
+for kind in (torch.float32, torch.bfloat16):
+    best = 0.0
+    for n in (256, 512, 1024):
+        a, b = torch.randn(n, n, dtype=kind), torch.randn(n, n, dtype=kind)
+        for _ in range(2): a @ b
+        t, k = time.perf_counter(), 0
+        while time.perf_counter() - t < 0.5 or k < 2:
+            a @ b; k += 1
+        best = max(best, 2 * n ** 3 * k / (time.perf_counter() - t) / 1e9)
+    out[str(kind).split(".")[1]] = best
+print(json.dumps(out))
+"""
+    r = subprocess.run([python, "-c", code], capture_output=True, text=True, check=True)
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def model_flops(label: str) -> float | None:
+    """Training FLOPs per sample of a Meta-World row (bench/flops.py), None for the tiny rows."""
+    if not label.startswith("metaworld"):
+        return None
+    sys.path.insert(0, str(REPO / "bench"))
+    import flops
+
+    model = "metaworld-cpu.toml" if label.startswith("metaworld-v1/") else "metaworld-fast.toml"
+    return flops.train_flops(flops.load(str(REPO / "configs" / "models" / model)), label.split("/", 1)[1])
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--wog", default=str(REPO / "target" / "debug" / "wog"))
@@ -134,6 +168,7 @@ def main():
     ap.add_argument("--out", default="")
     ap.add_argument("--json", default="")
     ap.add_argument("--metaworld", default="", help="a Meta-World LeRobot dataset with its feature cache: adds the CPU preset's rows")
+    ap.add_argument("--python", default=str(REPO / ".venv" / "bin" / "python"), help="python with torch, for the matmul peak")
     args = ap.parse_args()
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -156,8 +191,9 @@ def main():
     head = (
         f"`python3 bench/train_presets.py --steps {args.steps} --warmup {args.warmup} --batch {args.batch} "
         f"--threads {args.threads}" + (f" --metaworld {args.metaworld}" if args.metaworld else "")
-        + f"` (tiny model at 32 px and batch {args.batch}; `metaworld/*` rows: the Meta-World CPU preset, 128 px, "
-        f"DINOv2-S features from the cache, batch 32; medians of steps {args.warmup + 1}-{args.steps}; "
+        + f"` (tiny model at 32 px and batch {args.batch}; `metaworld/*` rows: the fast Meta-World preset "
+        f"(metaworld-fast.toml), `metaworld-v1/*` the earlier one (metaworld-cpu.toml), 128 px, DINOv2-S features from "
+        f"the cache, batch 32; medians of steps {args.warmup + 1}-{args.steps}; "
         "one fresh `wog train` process per row)\n\n"
         "| preset | dtype | samples/s | step (ms) | data (ms) | forward (ms) | backward (ms) | optimizer (ms) | peak RSS (MiB) |\n"
         "|---|---|---|---|---|---|---|---|---|\n"
@@ -167,6 +203,22 @@ def main():
         f"{r['forward_ms']:.0f} | {r['backward_ms']:.0f} | {r['optim_ms']:.1f} | {r['max_rss_mib']:.0f} |\n"
         for r in results
     )
+    mw = [r for r in results if r["preset"].startswith("metaworld")]
+    if mw:
+        peak = matmul_peak(args.python, args.threads)
+        body += (f"\nModel FLOPs per training sample (bench/flops.py) and the achieved fraction of this CPU's torch matmul "
+                 f"peak measured in the same run ({args.threads} threads: f32 {peak['float32']:.0f} GFLOP/s, bf16 "
+                 f"{peak['bfloat16']:.0f} GFLOP/s):\n\n| preset | dtype | MFLOP / sample | GFLOP/s achieved | % of peak | "
+                 "samples/s vs metaworld-v1 |\n|---|---|---|---|---|---|\n")
+        for r in mw:
+            f = model_flops(r["preset"])
+            achieved = f * r["samples_per_s"] / 1e9
+            pk = peak["float32" if r["dtype"] == "f32" else "bfloat16"]
+            base = next((b for b in mw if b["dtype"] == r["dtype"]
+                         and b["preset"] == r["preset"].replace("metaworld/", "metaworld-v1/")), None)
+            ratio = f"{r['samples_per_s'] / base['samples_per_s']:.2f}x" if base and base is not r else "-"
+            body += (f"| {r['preset']} | {r['dtype']} | {f / 1e6:.0f} | {achieved:.1f} | {100 * achieved / pk:.0f} % | "
+                     f"{ratio} |\n")
     print(head + body)
     if args.out:
         with open(args.out, "a") as f:
