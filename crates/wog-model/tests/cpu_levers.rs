@@ -1,13 +1,10 @@
 //! The CPU-size levers of issue 12, behaviourally: pooled vision tokens, hashed-word prompts, a state input
 //! (proprioception / the privileged oracle), repeated flow draws per VLM forward.
-use std::path::Path;
-use wog_model::config::{PolicyConfig, TokenizerSpec};
-use wog_model::{Objective, Policy, PolicyBatch};
+mod common;
+use common::{batch, tiny};
+use wog_model::config::TokenizerSpec;
+use wog_model::{Objective, Policy};
 use wog_nn::{Device, Kind, Tensor};
-
-fn tiny() -> PolicyConfig {
-    PolicyConfig::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/models/tiny.toml")).unwrap()
-}
 
 /// Perturbs the head's zero-initialised weights so its output depends on the conditions.
 fn wake_head(p: &Policy) {
@@ -86,21 +83,6 @@ fn a_state_input_is_required_and_changes_the_chunk() {
     let x = o.act_batch_seeded(&img, Some(&s1), &instr, &[1, 2]).unwrap();
     let y = o.act_batch_seeded(&other, Some(&s1), &instr, &[1, 2]).unwrap();
     assert!(max_diff(&x, &y) < 1e-6, "condition_on_z = false ignores the image");
-}
-
-fn batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
-    let s = cfg.vlm.image_size;
-    let o = (Kind::Float, Device::Cpu);
-    PolicyBatch {
-        images: Tensor::rand([b, 3, s, s], o),
-        vision_features: None,
-        state: None,
-        instructions: (0..b).map(|i| format!("task {i}")).collect(),
-        actions: Tensor::rand([b, 16, cfg.head.action_dim], o) * 2.0 - 1.0,
-        action_mask: Tensor::ones([b, 16], o),
-        has_actions: Tensor::ones([b], o),
-        future: None,
-    }
 }
 
 #[test]

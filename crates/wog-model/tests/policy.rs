@@ -1,27 +1,11 @@
 //! Shapes of every module (tiny preset), analytic parameter counts, and bad-input errors.
+mod common;
 use std::path::Path;
 use wog_model::config::PolicyConfig;
-use wog_model::{FutureInput, Objective, Policy, PolicyBatch};
+use wog_model::{Objective, Policy, PolicyBatch};
 use wog_nn::{Device, Kind, Tensor};
 
-fn tiny() -> PolicyConfig {
-    PolicyConfig::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/models/tiny.toml")).unwrap()
-}
-
-fn batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
-    let s = cfg.vlm.image_size;
-    let o = (Kind::Float, Device::Cpu);
-    PolicyBatch {
-        images: Tensor::rand([b, 3, s, s], o),
-        vision_features: None,
-        state: None,
-        instructions: (0..b).map(|i| format!("task number {i}")).collect(),
-        actions: Tensor::rand([b, 16, cfg.head.action_dim], o) * 2.0 - 1.0,
-        action_mask: Tensor::ones([b, 16], o),
-        has_actions: Tensor::ones([b], o),
-        future: Some(FutureInput::Frames(Tensor::rand([b, 4, 3, s, s], o))),
-    }
-}
+use common::{batch, tiny};
 
 #[test]
 fn every_module_has_the_documented_shapes() {

@@ -1,5 +1,33 @@
-//! A plain Adam step over raw tensors, for tests that exercise one module without the trainer.
-use wog_nn::Tensor;
+//! Shared by the tests: a plain Adam step over raw tensors (tests that exercise one module without the trainer),
+//! the tiny preset and a random training batch for it.
+#![allow(dead_code)] // each test binary uses its own subset
+use std::path::Path;
+use wog_model::config::PolicyConfig;
+use wog_model::{FutureInput, PolicyBatch};
+use wog_nn::{Device, Kind, Tensor};
+
+/// The tiny preset (configs/models/tiny.toml).
+pub fn tiny() -> PolicyConfig {
+    PolicyConfig::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/models/tiny.toml")).unwrap()
+}
+
+/// A random batch of `b` samples for `cfg`, with future frames.
+pub fn batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
+    let s = cfg.vlm.image_size;
+    let o = (Kind::Float, Device::Cpu);
+    PolicyBatch {
+        images: Tensor::rand([b, 3, s, s], o),
+        vision_features: None,
+        state: None,
+        instructions: (0..b).map(|i| format!("task number {i}")).collect(),
+        actions: Tensor::rand([b, 16, cfg.head.action_dim], o) * 2.0 - 1.0,
+        action_mask: Tensor::ones([b, 16], o),
+        has_actions: Tensor::ones([b], o),
+        future: Some(FutureInput::Frames(Tensor::rand([b, 4, 3, s, s], o))),
+    }
+}
+
+
 
 pub struct Adam {
     params: Vec<Tensor>,
