@@ -217,10 +217,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Serve(args) => serve::run(args),
         Cmd::Probe { checkpoint, dataset, every, seed, json } => {
             let (policy, ck) = wog_train::load_policy(&checkpoint, wog_nn::Device::Cpu)?;
-            let norm = match ck.read_text("norm_stats.json")? {
-                Some(t) => Some(serde_json::from_str::<wog_train::lerobot::ActionNorm>(&t)?),
-                None => None,
-            };
+            let norm = wog_train::lerobot::ActionNorm::from_checkpoint(&ck)?;
             let targets = wog_train::probe::metaworld_targets();
             let r = wog_train::probe::run(&policy, norm.as_ref(), &dataset, &targets, every, seed)?;
             print!("{}", wog_train::probe::markdown(&r));

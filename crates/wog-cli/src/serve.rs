@@ -40,12 +40,7 @@ impl WogBackend {
         let device = wog_nn::parse_device(device)?;
         let (policy, ck) = wog_train::load_policy(checkpoint, device)
             .with_context(|| format!("{}: cannot load the checkpoint", checkpoint.display()))?;
-        let norm = match ck.read_text("norm_stats.json")? {
-            Some(t) => Some(serde_json::from_str::<ActionNorm>(&t).with_context(|| {
-                format!("{}: not a valid norm_stats.json", ck.dir.join("norm_stats.json").display())
-            })?),
-            None => None,
-        };
+        let norm = ActionNorm::from_checkpoint(&ck)?;
         Ok(Self::from_policy(policy, norm).with_compute(compute))
     }
 
@@ -112,7 +107,9 @@ impl WogBackend {
                 for (i, o) in obs.iter().enumerate() {
                     match &o.state {
                         Some(st) if st.len() == d => v.extend_from_slice(st),
-                        Some(st) => bail!("observation {i}: observation/state has {} values, the model takes {d}", st.len()),
+                        Some(st) => {
+                            bail!("observation {i}: observation/state has {} values, the model takes {d}", st.len())
+                        }
                         None => bail!("observation {i}: this model needs observation/state ({d} values)"),
                     }
                 }

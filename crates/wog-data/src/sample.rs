@@ -197,11 +197,15 @@ pub fn build_sample(
     })
 }
 
+/// The raw `key` feature of frame t of an episode, [dim].
+pub fn feature_row(ds: &LeRobotDataset, name: &str, episode: usize, t: usize, key: &str) -> Result<Vec<f32>> {
+    let dim = ds.column(key).ok_or_else(|| input_err(format!("{name}: no state feature '{key}'")))?.dim;
+    Ok(ds.episode_values(episode, key)?[t * dim..(t + 1) * dim].to_vec())
+}
+
 /// The `key` feature of frame t, normalised with the dataset's own statistics of it (`mode`).
-pub fn state_at(ds: &LeRobotDataset, name: &str, episode: usize, t: usize, key: &str, mode: NormMode) -> Result<Vec<f32>> {
-    let col = ds.column(key).ok_or_else(|| input_err(format!("{name}: no state feature '{key}'")))?;
-    let dim = col.dim;
-    let mut v = ds.episode_values(episode, key)?[t * dim..(t + 1) * dim].to_vec();
+fn state_at(ds: &LeRobotDataset, name: &str, episode: usize, t: usize, key: &str, mode: NormMode) -> Result<Vec<f32>> {
+    let mut v = feature_row(ds, name, episode, t, key)?;
     let stats = ds
         .stats()
         .and_then(|s| s.get(key))

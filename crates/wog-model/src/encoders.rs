@@ -396,7 +396,8 @@ pub fn tokenizer(spec: &TokenizerSpec, lm: &LmSpec) -> Result<TextTokenizer> {
                         .into(),
                 ));
             };
-            let t = wog_lm::WordTokenizer::new(*vocab_size).map_err(|e| PolicyError::Config(format!("vlm.tokenizer: {e}")))?;
+            let t = wog_lm::WordTokenizer::new(*vocab_size)
+                .map_err(|e| PolicyError::Config(format!("vlm.tokenizer: {e}")))?;
             return Ok(TextTokenizer::Words(t));
         }
         TokenizerSpec::Gguf => {

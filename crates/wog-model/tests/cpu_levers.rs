@@ -1,30 +1,14 @@
 //! The CPU-size levers of issue 12, behaviourally: pooled vision tokens, hashed-word prompts, a state input
 //! (proprioception / the privileged oracle), repeated flow draws per VLM forward.
 mod common;
-use common::{batch, tiny};
+use common::{batch, max_diff, tiny, wake_head};
 use wog_model::config::TokenizerSpec;
 use wog_model::{Objective, Policy};
 use wog_nn::{Device, Kind, Tensor};
 
-/// Perturbs the head's zero-initialised weights so its output depends on the conditions.
-fn wake_head(p: &Policy) {
-    wog_nn::manual_seed(7);
-    wog_nn::no_grad(|| {
-        for (name, mut t) in wog_nn::io::named_variables(&p.vs) {
-            if name.starts_with("head.") {
-                let _ = t.g_add_(&(t.randn_like() * 0.05));
-            }
-        }
-    });
-}
-
 fn images(n: i64, s: i64) -> Tensor {
     wog_nn::manual_seed(11);
     Tensor::randint(256, [n, s, s, 3], (Kind::Uint8, Device::Cpu))
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
-    f64::try_from((a - b).abs().max()).unwrap()
 }
 
 #[test]

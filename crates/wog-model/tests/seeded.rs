@@ -1,7 +1,7 @@
 //! Seeded acting: a row's chunk depends only on its own image, instruction and seed — not on what it is batched
 //! with, the batch order or libtorch's global RNG — so a server may fuse requests without changing any answer.
-use std::path::Path;
-use wog_model::config::PolicyConfig;
+mod common;
+use common::{max_diff, tiny, wake_head};
 use wog_model::Policy;
 use wog_nn::{Device, Kind, Tensor};
 
@@ -10,32 +10,16 @@ use wog_nn::{Device, Kind, Tensor};
 /// (measured: at most 2.4e-7).
 const TOL: f64 = 1e-5;
 
-fn tiny() -> PolicyConfig {
-    PolicyConfig::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/models/tiny.toml")).unwrap()
-}
-
-/// The tiny policy with its head's zero-initialised (adaLN-Zero, final layer) weights perturbed, so the chunk
-/// depends on the image and the prompt, not only on the noise.
+/// The tiny policy with its head woken (`common::wake_head`), so the chunk depends on the image and the prompt.
 fn policy() -> Policy {
     let p = Policy::new(&tiny(), Device::Cpu, 3).unwrap();
-    wog_nn::manual_seed(7);
-    wog_nn::no_grad(|| {
-        for (name, mut t) in wog_nn::io::named_variables(&p.vs) {
-            if name.starts_with("head.") {
-                let _ = t.g_add_(&(t.randn_like() * 0.05));
-            }
-        }
-    });
+    wake_head(&p);
     p
 }
 
 fn images(n: i64) -> Tensor {
     wog_nn::manual_seed(11);
     Tensor::randint(256, [n, 32, 32, 3], (Kind::Uint8, Device::Cpu))
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
-    f64::try_from((a - b).abs().max()).unwrap()
 }
 
 #[test]

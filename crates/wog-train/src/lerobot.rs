@@ -59,6 +59,17 @@ pub struct StateNorm {
 }
 
 impl ActionNorm {
+    /// The checkpoint's `norm_stats.json` (None when it has none: its chunks stay normalised).
+    pub fn from_checkpoint(ck: &crate::checkpoint::Checkpoint) -> Result<Option<Self>> {
+        let Some(text) = ck.read_text("norm_stats.json")? else { return Ok(None) };
+        serde_json::from_str(&text).map(Some).map_err(|e| {
+            TrainError::Checkpoint(format!(
+                "{}: not a valid norm_stats.json ({e})",
+                ck.dir.join("norm_stats.json").display()
+            ))
+        })
+    }
+
     /// Un-normalises rows of actions in place.
     pub fn unnormalise(&self, x: &mut [f32]) -> Result<()> {
         wog_data::norm::unnormalise(&self.stats, self.mode, None, x).map_err(|e| TrainError::Data(e.to_string()))
@@ -241,9 +252,11 @@ impl BatchSource for LerobotSource {
 
     fn norm_stats_json(&self) -> Option<String> {
         let s = self.loader.sources().iter().find(|s| s.stats.is_some())?;
-        let state = s.spec.state_key.as_ref().and_then(|k| {
-            Some(StateNorm { key: k.clone(), stats: s.dataset.stats()?.get(k)?.clone() })
-        });
+        let state = s
+            .spec
+            .state_key
+            .as_ref()
+            .and_then(|k| Some(StateNorm { key: k.clone(), stats: s.dataset.stats()?.get(k)?.clone() }));
         let n = ActionNorm {
             dataset: s.name.clone(),
             action_key: s.spec.action_key.clone(),

@@ -112,7 +112,9 @@ pub fn run(
         (None, _) => None,
         (Some(_), Some(s)) => Some(s.key.clone()),
         (Some(_), None) => {
-            return Err(TrainError::Config("probe: the policy takes a state input but its norm_stats.json names none".into()))
+            return Err(TrainError::Config(
+                "probe: the policy takes a state input but its norm_stats.json names none".into(),
+            ))
         }
     };
     let mut env_dim = 0;
@@ -132,9 +134,7 @@ pub fn run(
             fr.chunks.extend(c);
             fr.mask.extend(m.iter().map(|&b| b as u8 as f32));
             if let Some(k) = &state_key {
-                let v = ds.episode_values(ep, k).map_err(derr)?;
-                let sd = v.len() / meta.length.max(1);
-                let mut row = v[t * sd..(t + 1) * sd].to_vec();
+                let mut row = wog_data::sample::feature_row(&ds, "probe", ep, t, k).map_err(derr)?;
                 norm.expect("checked above").normalise_state(&mut row)?;
                 fr.state.extend(row);
             }
@@ -145,7 +145,10 @@ pub fn run(
         return Err(TrainError::Data(format!("probe: {} has too few episodes/frames ({n})", dataset.display())));
     }
     if let Some(bad) = targets.iter().find(|t| t.to > env_dim) {
-        return Err(TrainError::Data(format!("probe: target {} [{}, {}) is past {env_key}'s {env_dim} dims", bad.name, bad.from, bad.to)));
+        return Err(TrainError::Data(format!(
+            "probe: target {} [{}, {}) is past {env_key}'s {env_dim} dims",
+            bad.name, bad.from, bad.to
+        )));
     }
     let _guard = wog_nn::no_grad_guard();
     let device = policy.device();
@@ -162,14 +165,18 @@ pub fn run(
         let out = policy.vlm.forward_features(&f, instr, policy.cfg.predictor.last_k)?;
         if norm.is_some() {
             let state = policy.cfg.head.state_dim.map(|d| {
-                Tensor::from_slice(&fr.state[start * d as usize..(start + len) * d as usize]).view([len as i64, d]).to_device(device)
+                Tensor::from_slice(&fr.state[start * d as usize..(start + len) * d as usize])
+                    .view([len as i64, d])
+                    .to_device(device)
             });
             let cond = policy.head.embed_conditions(&out.z, state.as_ref(), None);
             let noise = Tensor::stack(
                 &(start..start + len).map(|i| policy.action_noise(seed.wrapping_add(i as u64))).collect::<Vec<_>>(),
                 0,
             );
-            samples.push(policy.head.sample_from(&cond, &noise, policy.cfg.head.sample_steps).to_device(wog_nn::Device::Cpu));
+            samples.push(
+                policy.head.sample_from(&cond, &noise, policy.cfg.head.sample_steps).to_device(wog_nn::Device::Cpu),
+            );
         }
         zs.push(out.z.to_kind(Kind::Double).to_device(wog_nn::Device::Cpu));
     }
@@ -256,11 +263,7 @@ fn action_error(pred: &[f32], expert: &[f32], mask: &[f32], horizon: usize, dim:
 /// skipped). λ is chosen from a grid by 2-fold cross-validation inside the fit rows. d = 0 scores the fit
 /// mean (R² ≈ 0 up to the split's shift).
 pub fn ridge_r2(x: &Tensor, y: &Tensor, fit: &[bool]) -> Result<f64> {
-    let idx = |want: bool| {
-        let v: Vec<i64> = fit.iter().enumerate().filter(|(_, &f)| f == want).map(|(i, _)| i as i64).collect();
-        Tensor::from_slice(&v)
-    };
-    let (fi, ti) = (idx(true), idx(false));
+    let (fi, ti) = (rows_where(fit, true), rows_where(fit, false));
     let (xf, yf) = (x.index_select(0, &fi), y.index_select(0, &fi));
     let (xt, yt) = (x.index_select(0, &ti), y.index_select(0, &ti));
     // 2-fold split of the fit rows for λ.
@@ -281,12 +284,14 @@ pub fn ridge_r2(x: &Tensor, y: &Tensor, fit: &[bool]) -> Result<f64> {
     score(&xf, &yf, &xt, &yt, best.1)
 }
 
+/// Indices of the rows where `mask` equals `want`, as an index tensor.
+fn rows_where(mask: &[bool], want: bool) -> Tensor {
+    let v: Vec<i64> = mask.iter().enumerate().filter(|(_, &m)| m == want).map(|(i, _)| i as i64).collect();
+    Tensor::from_slice(&v)
+}
+
 fn fit_score(x: &Tensor, y: &Tensor, half: &[bool], lambda: f64, swap: bool) -> Result<f64> {
-    let sel = |want: bool| {
-        let v: Vec<i64> = half.iter().enumerate().filter(|(_, &h)| h == want).map(|(i, _)| i as i64).collect();
-        Tensor::from_slice(&v)
-    };
-    let (a, b) = if swap { (sel(false), sel(true)) } else { (sel(true), sel(false)) };
+    let (a, b) = (rows_where(half, !swap), rows_where(half, swap));
     score(&x.index_select(0, &a), &y.index_select(0, &a), &x.index_select(0, &b), &y.index_select(0, &b), lambda)
 }
 
@@ -338,7 +343,8 @@ pub fn markdown(r: &ProbeReport) -> String {
         "probe on {} ({} episodes, {} frames; ridge fit on even episodes, R² on odd)\n\n| input | dim |",
         r.dataset, r.episodes, r.frames
     );
-    let names: Vec<&str> = r.rows.first().map(|row| row.r2.iter().map(|(n, _)| n.as_str()).collect()).unwrap_or_default();
+    let names: Vec<&str> =
+        r.rows.first().map(|row| row.r2.iter().map(|(n, _)| n.as_str()).collect()).unwrap_or_default();
     for n in &names {
         s.push_str(&format!(" R² {n} |"));
     }

@@ -116,9 +116,10 @@ impl Trainer {
         }
         source.seek(0)?;
         // The EMA shadows every parameter this objective trains (frozen ones equal their EMA anyway).
-        let ema = cfg.ema.as_ref().map(|_| {
-            wog_nn::params::snapshot(&policy.vs).into_iter().filter(|(n, _)| trained.contains(n)).collect()
-        });
+        let ema = cfg
+            .ema
+            .as_ref()
+            .map(|_| wog_nn::params::snapshot(&policy.vs).into_iter().filter(|(n, _)| trained.contains(n)).collect());
         let mut t = Self { cfg, model_cfg, policy, optim, dp, source, ema, step: 0, resumed_from: None };
         if resume {
             t.resume()?;
@@ -421,6 +422,9 @@ pub fn load_policy(path: &Path, device: wog_nn::Device) -> Result<(Policy, Check
 /// A checkpoint trained with `[ema]` acts with the EMA weights (stored as `ema.<name>` in its optimizer file);
 /// returns how many tensors were replaced (0 without an EMA).
 pub fn apply_ema(policy: &Policy, ck: &Checkpoint) -> Result<usize> {
+    if !ck.dir.join("optimizer.safetensors").exists() {
+        return Ok(0);
+    }
     let opt = ck.optimizer()?;
     let vars = policy.vs.variables();
     let _g = wog_nn::no_grad_guard();

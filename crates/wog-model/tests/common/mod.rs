@@ -3,7 +3,7 @@
 #![allow(dead_code)] // each test binary uses its own subset
 use std::path::Path;
 use wog_model::config::PolicyConfig;
-use wog_model::{FutureInput, PolicyBatch};
+use wog_model::{FutureInput, Policy, PolicyBatch};
 use wog_nn::{Device, Kind, Tensor};
 
 /// The tiny preset (configs/models/tiny.toml).
@@ -26,8 +26,6 @@ pub fn batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
         future: Some(FutureInput::Frames(Tensor::rand([b, 4, 3, s, s], o))),
     }
 }
-
-
 
 pub struct Adam {
     params: Vec<Tensor>,
@@ -73,4 +71,21 @@ impl Adam {
             }
         });
     }
+}
+
+/// Perturbs the head's zero-initialised (adaLN-Zero, final layer) weights, so its chunk depends on the
+/// conditions (image, prompt, state), not only on the noise.
+pub fn wake_head(p: &Policy) {
+    wog_nn::manual_seed(7);
+    wog_nn::no_grad(|| {
+        for (name, mut t) in wog_nn::io::named_variables(&p.vs) {
+            if name.starts_with("head.") {
+                let _ = t.g_add_(&(t.randn_like() * 0.05));
+            }
+        }
+    });
+}
+
+pub fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+    f64::try_from((a - b).abs().max()).unwrap()
 }
