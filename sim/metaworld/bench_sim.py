@@ -134,14 +134,44 @@ def offline(wog: str, ckpt: Path, data: Path, out: Path, batches: int) -> dict:
     return m
 
 
-def run_jobs(jobs: dict[str, tuple[list[str], callable]], workers: int) -> dict[str, object]:
+def train_progress(out: Path, steps: int) -> str:
+    """One training run's progress from the tail of its metrics.jsonl: step, samples/s, flow loss, ETA."""
+    try:
+        with open(out / "metrics.jsonl", "rb") as f:
+            f.seek(max(0, f.seek(0, 2) - 4096))
+            rows = [json.loads(l) for l in f.read().decode(errors="replace").splitlines()[1:] if l.startswith("{")]
+    except (OSError, ValueError):
+        return "starting"
+    rows = [r for r in rows if "flow" in r]
+    if not rows:
+        return "starting"
+    r = rows[-1]
+    sps = statistics.fmean(x["samples_per_s"] for x in rows[-10:])
+    eta = (steps - r["step"]) * r.get("step_s", 0.0)
+    return f"step {r['step']}/{steps}, {sps:.0f} samples/s, flow {r['flow']:.3f}, ETA {eta / 60:.1f} min"
+
+
+def eval_progress(out: Path) -> str:
+    """One evaluation's progress: the last line eval.py printed (task, episodes done)."""
+    try:
+        lines = (out.parent / f"{out.name}.eval.log").read_text(errors="replace").splitlines()
+    except OSError:
+        return "starting"
+    done = [l for l in lines if l.startswith("[")]
+    return done[-1].strip() if done else "starting"
+
+
+def run_jobs(jobs: dict[str, tuple[list[str], callable]], workers: int,
+             progress: dict[str, callable] | None = None, every: float = 60.0) -> dict[str, object]:
     """Runs named jobs (deps, fn) on `workers` threads, each job once all its deps finished; returns their results.
-    A failing job stops the whole run (its SystemExit is re-raised)."""
+    A failing job stops the whole run (its SystemExit is re-raised). Every `every` seconds it logs one line per
+    running job from `progress[name]()` (training step, samples/s, loss, ETA), unless WOG_NO_PROGRESS is set."""
     import concurrent.futures as cf
 
     done: dict[str, object] = {}
     pending = dict(jobs)
     running: dict[cf.Future, str] = {}
+    quiet = bool(os.environ.get("WOG_NO_PROGRESS")) or not progress
     with cf.ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         while pending or running:
             for name in [n for n, (deps, _) in pending.items() if all(d in done for d in deps)]:
@@ -150,9 +180,13 @@ def run_jobs(jobs: dict[str, tuple[list[str], callable]], workers: int) -> dict[
                 running[pool.submit(pending.pop(name)[1])] = name
             if not running:
                 raise SystemExit(f"error: jobs {sorted(pending)} wait on jobs that never ran")
-            finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+            finished, _ = cf.wait(running, timeout=None if quiet else every, return_when=cf.FIRST_COMPLETED)
             for f in finished:
                 done[running.pop(f)] = f.result()
+            if not finished and not quiet:
+                for name in running.values():
+                    status = progress[name]() if name in progress else "running"
+                    log(f"  {name}: {status}  ({len(done)}/{len(jobs)} done)")
     return done
 
 
@@ -357,7 +391,9 @@ def main() -> None:
                 wog, "vanilla", sd / "vanilla", args.steps, seed, data, args.set, th))
             ckpts["vanilla"].append(sd / "vanilla")
     log(f"training: {len(jobs)} runs, {args.parallel} at a time")
-    secs = run_jobs(jobs, args.parallel)
+    outs = {f"{v}/{seed}": out / f"seed{seed}" / v for seed in seeds for v in ("wog-stage1",) + VARIANTS}
+    steps_of = lambda name: args.steps if name.startswith("vanilla") else half
+    secs = run_jobs(jobs, args.parallel, {n: (lambda n=n: train_progress(outs[n], steps_of(n))) for n in jobs})
     train_s: dict[str, list[float]] = {v: [] for v in variants}
     for seed in seeds:
         for v in variants:
@@ -373,7 +409,9 @@ def main() -> None:
                                                                      evaluate(wog, ck, ck / "eval", args))[1])
     evals["expert"] = ([], lambda: evaluate(wog, None, out / "expert", args))
     log(f"closed loop: {len(evals)} evaluations, {args.parallel} at a time")
-    got = run_jobs(evals, args.parallel)
+    eval_dirs = {f"{v}/{seed}": ckpts[v][i] / "eval" for i, seed in enumerate(seeds) for v in variants}
+    eval_dirs["expert"] = out / "expert"
+    got = run_jobs(evals, args.parallel, {n: (lambda n=n: eval_progress(eval_dirs[n])) for n in evals})
     results: dict[str, list[dict]] = {"expert": [got["expert"]]}
     for v in variants:
         results[v] = [got[f"{v}/{seed}"] for seed in seeds]

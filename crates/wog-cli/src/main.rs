@@ -14,6 +14,10 @@ mod serve;
 #[derive(Parser)]
 #[command(name = "wog", version, about = "World Guidance VLA policies: train, evaluate, serve")]
 struct Cli {
+    /// Write the log to this file (appended) instead of the terminal, which then shows only the progress bars
+    /// (training steps, samples/s, loss, ETA; hidden when `WOG_NO_PROGRESS` is set or stderr is not a terminal).
+    #[arg(long, global = true, value_name = "FILE")]
+    log: Option<PathBuf>,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -41,10 +45,14 @@ enum Cmd {
     },
     /// Render a run's metrics.jsonl (losses, lr, grad norm, condition cosine) to a PNG.
     Plot {
-        /// A run folder or its metrics.jsonl.
-        run: PathBuf,
+        /// Run folders (or their metrics.jsonl), drawn on one figure in one colour each.
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
         #[arg(long, default_value = "curves.png")]
         out: PathBuf,
+        /// The figure's title (default: the run, its preset and its last step; or the runs' names).
+        #[arg(long)]
+        title: Option<String>,
     },
     /// Parameter counts of a model preset per module (analytic: paper-size presets are not allocated).
     Params {
@@ -161,12 +169,33 @@ enum CacheCmd {
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("WOG_LOG").unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        .init();
-    if let Err(e) = run(Cli::parse()) {
-        eprintln!("error: {e:#}");
+    let cli = Cli::parse();
+    let filter = || tracing_subscriber::EnvFilter::try_from_env("WOG_LOG").unwrap_or_else(|_| "info".into());
+    let log_file = match &cli.log {
+        Some(path) => match std::fs::OpenOptions::new().create(true).append(true).open(path) {
+            Ok(f) => Some((path.clone(), f)),
+            Err(e) => {
+                eprintln!("error: {}: cannot open the log file ({e})", path.display());
+                std::process::exit(1);
+            }
+        },
+        None => None,
+    };
+    match &log_file {
+        Some((_, f)) => {
+            let f = f.try_clone().expect("a log file handle can be cloned");
+            tracing_subscriber::fmt().with_env_filter(filter()).with_ansi(false).with_writer(std::sync::Mutex::new(f)).init()
+        }
+        None => tracing_subscriber::fmt().with_env_filter(filter()).with_writer(std::io::stderr).init(),
+    }
+    if let Err(e) = run(cli) {
+        if let Some((path, mut f)) = log_file {
+            use std::io::Write;
+            let _ = writeln!(f, "error: {e:#}");
+            eprintln!("error: {e:#} (log: {})", path.display());
+        } else {
+            eprintln!("error: {e:#}");
+        }
         std::process::exit(1);
     }
 }
@@ -204,10 +233,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Cmd::Params { model, json } => params::run(&model, json),
-        Cmd::Plot { run, out } => {
-            let metrics = if run.is_dir() { run.join("metrics.jsonl") } else { run };
-            plot::run(&metrics, &out)
-        }
+        Cmd::Plot { runs, out, title } => plot::run(&runs, &out, title.as_deref()),
         Cmd::Bench { model, batch, steps, torch, out } => {
             bench::run(bench::BenchArgs { model: &model, batch, steps, torch, out: out.as_deref() })
         }

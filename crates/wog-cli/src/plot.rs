@@ -1,62 +1,172 @@
-//! `wog plot`: a run's `metrics.jsonl` rendered as a PNG of its training curves.
+//! `wog plot RUN [RUN ...]`: the curves of one or several runs' `metrics.jsonl` as one PNG a person can read.
 //!
-//! The image has no text: `plotters` without a font feature cannot draw glyphs, and the project carries no font
-//! file, so nothing here depends on a system font. Colours and panels are fixed instead (top to bottom):
+//! Six panels, each with a title, labelled axes with tick values, and a legend naming every curve (one colour per
+//! run; solid and dashed lines tell two quantities of one run apart):
 //!
-//! 1. log y: `loss` (blue), `flow` (red), `condition` (green); eval `flow_from_z` (magenta dots);
-//!    light grey lines at every power of ten.
-//! 2. log y: `lr` (black).
-//! 3. log y: `grad_norm` (orange).
-//! 4. linear y in [-1, 1]: eval `condition_cos_mean` (magenta line and dots); grey lines at -1, -0.5, 0, 0.5, 1.
+//! 1. training loss (log y): `flow` (velocity MSE, solid) and `condition` (1 − cos, dashed);
+//! 2. held-out flow loss (log y): eval `flow_from_z` (solid) and `flow_with_future` (dashed, stage I's bound);
+//! 3. held-out condition cosine (linear y in [−1, 1]): eval `condition_cos_mean`;
+//! 4. learning rate (linear y); 5. gradient norm (log y); 6. throughput (samples/s, linear y).
 //!
-//! Every panel shares the step axis, from the first to the last step in the file. The ranges of each panel are
-//! logged (`tracing::info`), so the numbers behind the picture are one `RUST_LOG=info` away.
+//! A panel without points says so in its frame ("no eval points …") instead of staying blank. The figure's title
+//! names the run (its folder, the config's `name` and the model's name from the run's resolved config) and its
+//! last step. Text is drawn with DejaVu Sans from the Debian package `fonts-dejavu-core` (set-up installs it;
+//! `WOG_FONT` names another TrueType file), through plotters' `ab_glyph` renderer.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 use anyhow::{anyhow, bail, Context};
+use plotters::coord::ranged1d::ValueFormatter;
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use plotters::style::FontStyle;
 
 /// Width of the PNG in pixels.
-pub const WIDTH: u32 = 1200;
-/// Height of one panel in pixels; the PNG is `4 * PANEL_HEIGHT` high.
-pub const PANEL_HEIGHT: u32 = 250;
-const PANELS: u32 = 4;
+pub const WIDTH: u32 = 1500;
+/// Height of one row of panels in pixels; the PNG is `ROWS * ROW_HEIGHT + TITLE_HEIGHT` high.
+pub const ROW_HEIGHT: u32 = 380;
+const ROWS: u32 = 3;
+const TITLE_HEIGHT: u32 = 50;
+/// The PNG's height in pixels.
+pub const HEIGHT: u32 = ROWS * ROW_HEIGHT + TITLE_HEIGHT;
 
-const MAGENTA: RGBColor = RGBColor(200, 0, 200);
-const ORANGE: RGBColor = RGBColor(230, 130, 0);
-const DARK_GREEN: RGBColor = RGBColor(0, 150, 0);
-const GRID: RGBColor = RGBColor(215, 215, 215);
+/// Run colours (matplotlib's tab10), in the order the runs are given.
+const PALETTE: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(23, 190, 207),
+];
+const GREY: RGBColor = RGBColor(110, 110, 110);
+
+const FONT_PATHS: [&str; 3] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+];
+
+type Series = Vec<(f64, f64)>;
 
 /// The curves of one run, as (step, value) points in file order.
 #[derive(Debug, Default)]
 struct Curves {
-    loss: Vec<(f64, f64)>,
-    flow: Vec<(f64, f64)>,
-    condition: Vec<(f64, f64)>,
-    lr: Vec<(f64, f64)>,
-    grad_norm: Vec<(f64, f64)>,
-    eval_cos: Vec<(f64, f64)>,
-    eval_flow: Vec<(f64, f64)>,
+    flow: Series,
+    condition: Series,
+    lr: Series,
+    grad_norm: Series,
+    samples_per_s: Series,
+    eval_flow: Series,
+    eval_future: Series,
+    eval_cos: Series,
 }
 
-/// Reads `metrics` (one JSON object per line) and writes the curves to the PNG `out` (`WIDTH` x `4 * PANEL_HEIGHT`).
-pub fn run(metrics: &Path, out: &Path) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(metrics).with_context(|| format!("{}: cannot read", metrics.display()))?;
-    let curves = parse(&text, metrics)?;
+/// One run: its legend label, the config/model names from its `config.toml` (when present) and its curves.
+struct Run {
+    label: String,
+    preset: Option<String>,
+    curves: Curves,
+}
+
+/// Reads every run (a folder holding `metrics.jsonl`, or the file itself) and writes one PNG (`WIDTH` x `HEIGHT`).
+pub fn run(runs: &[PathBuf], out: &Path, title: Option<&str>) -> anyhow::Result<()> {
+    if runs.is_empty() {
+        bail!("wog plot: name at least one run folder or metrics.jsonl");
+    }
+    if runs.len() > PALETTE.len() {
+        bail!("wog plot: at most {} runs on one figure, got {}", PALETTE.len(), runs.len());
+    }
+    let runs = runs.iter().map(|r| load(r)).collect::<anyhow::Result<Vec<_>>>()?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create the directory", dir.display()))?;
     }
-    draw(&curves, out)?;
-    tracing::info!(
-        "{}: {} training points, {} eval points -> {}",
-        metrics.display(),
-        curves.loss.len().max(curves.lr.len()),
-        curves.eval_cos.len().max(curves.eval_flow.len()),
-        out.display()
-    );
+    register_font()?;
+    let title = title.map(str::to_string).unwrap_or_else(|| default_title(&runs));
+    draw(&runs, &title, out)?;
+    for r in &runs {
+        tracing::info!(
+            "{}: {} training points, {} eval points",
+            r.label,
+            r.curves.flow.len().max(r.curves.lr.len()),
+            r.curves.eval_flow.len().max(r.curves.eval_cos.len())
+        );
+    }
+    tracing::info!("wrote {}", out.display());
     Ok(())
+}
+
+fn load(path: &Path) -> anyhow::Result<Run> {
+    let (dir, metrics) =
+        if path.is_dir() { (path.to_path_buf(), path.join("metrics.jsonl")) } else { (parent(path), path.to_path_buf()) };
+    let text = std::fs::read_to_string(&metrics).with_context(|| format!("{}: cannot read", metrics.display()))?;
+    let curves = parse(&text, &metrics)?;
+    let label = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| dir.display().to_string());
+    let preset = ["config.resolved.toml", "config.toml"]
+        .iter()
+        .find_map(|f| std::fs::read_to_string(dir.join(f)).ok())
+        .and_then(|t| preset_name(&t));
+    Ok(Run { label, preset, curves })
+}
+
+fn parent(p: &Path) -> PathBuf {
+    p.parent().filter(|d| !d.as_os_str().is_empty()).map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."))
+}
+
+/// "config name (model name)" from a run's resolved config (`config.resolved.toml`, as the trainer writes it).
+fn preset_name(text: &str) -> Option<String> {
+    let t: toml::Table = text.parse().ok()?;
+    let name = t.get("name")?.as_str()?.to_string();
+    let model = t.get("model").and_then(|m| m.get("name")).and_then(|n| n.as_str());
+    Some(match model {
+        Some(m) => format!("{name} ({m})"),
+        None => name,
+    })
+}
+
+fn default_title(runs: &[Run]) -> String {
+    let last = |r: &Run| {
+        let c = &r.curves;
+        [&c.flow, &c.lr, &c.eval_flow, &c.eval_cos].iter().filter_map(|s| s.last().map(|p| p.0)).fold(0.0, f64::max)
+    };
+    match runs {
+        [r] => format!("{} — {}, {} steps", r.label, r.preset.as_deref().unwrap_or("training run"), last(r)),
+        _ => {
+            let names: Vec<String> = runs.iter().map(|r| format!("{} ({} steps)", r.label, last(r))).collect();
+            format!("{} runs: {}", runs.len(), names.join(", "))
+        }
+    }
+}
+
+/// Registers the TrueType font plotters draws every text with (once per process).
+fn register_font() -> anyhow::Result<()> {
+    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let candidates: Vec<PathBuf> = match std::env::var_os("WOG_FONT") {
+            Some(p) => vec![PathBuf::from(p)],
+            None => FONT_PATHS.iter().map(PathBuf::from).collect(),
+        };
+        let path = candidates.iter().find(|p| p.is_file()).ok_or_else(|| {
+            format!(
+                "no font for the plot's text: none of {} exists (install the Debian package fonts-dejavu-core, which \
+                 scripts/setup.sh does, or set WOG_FONT to a .ttf file)",
+                candidates.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+            )
+        })?;
+        let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+        for style in [FontStyle::Normal, FontStyle::Bold] {
+            plotters::style::register_font("sans-serif", style, bytes)
+                .map_err(|_| format!("{}: not a TrueType font plotters can read", path.display()))?;
+        }
+        Ok(())
+    })
+    .clone()
+    .map_err(|e| anyhow!(e))
 }
 
 /// A field that is absent or null gives None; a number gives Some; anything else is an error naming `what`.
@@ -81,200 +191,403 @@ fn parse(text: &str, metrics: &Path) -> anyhow::Result<Curves> {
         let step = number(obj, "step", &what)?.ok_or_else(|| anyhow!("{what}: expected a numeric `step`"))?;
         if let Some(eval) = obj.get("eval").filter(|v| !v.is_null()) {
             let eval = eval.as_object().ok_or_else(|| anyhow!("{what}: `eval` must be an object, got {eval}"))?;
-            if let Some(v) = number(eval, "condition_cos_mean", &what)? {
-                c.eval_cos.push((step, v));
-            }
-            if let Some(v) = number(eval, "flow_from_z", &what)? {
-                c.eval_flow.push((step, v));
-            }
+            let fields: [(&str, &mut Series); 3] = [
+                ("flow_from_z", &mut c.eval_flow),
+                ("flow_with_future", &mut c.eval_future),
+                ("condition_cos_mean", &mut c.eval_cos),
+            ];
+            push_fields(eval, fields, step, &what)?;
             continue;
         }
-        let fields: [(&str, &mut Vec<(f64, f64)>); 5] = [
-            ("loss", &mut c.loss),
+        let fields: [(&str, &mut Series); 5] = [
             ("flow", &mut c.flow),
             ("condition", &mut c.condition),
             ("lr", &mut c.lr),
             ("grad_norm", &mut c.grad_norm),
+            ("samples_per_s", &mut c.samples_per_s),
         ];
-        for (key, points) in fields {
-            if let Some(v) = number(obj, key, &what)? {
-                points.push((step, v));
+        push_fields(obj, fields, step, &what)?;
+        // Runs written before `flow` was logged apart carry only `loss`.
+        if obj.get("flow").is_none() {
+            if let Some(v) = number(obj, "loss", &what)?.filter(|v| v.is_finite()) {
+                c.flow.push((step, v));
             }
         }
     }
-    let train = c.loss.len() + c.flow.len() + c.condition.len() + c.lr.len() + c.grad_norm.len();
-    if train + c.eval_cos.len() + c.eval_flow.len() == 0 {
+    let all = [&c.flow, &c.condition, &c.lr, &c.grad_norm, &c.samples_per_s, &c.eval_flow, &c.eval_future, &c.eval_cos];
+    if all.iter().all(|s| s.is_empty()) {
         bail!(
-            "{}: no metrics found (expected lines with `step` and `loss`/`flow`/`condition`/`lr`/`grad_norm`, or `eval`)",
+            "{}: no metrics found (expected lines with `step` and `flow`/`loss`/`condition`/`lr`/`grad_norm`, or `eval`)",
             metrics.display()
         );
     }
     Ok(c)
 }
 
+/// Appends each present, finite `key` of `obj` to its series at `step`.
+fn push_fields<const N: usize>(
+    obj: &serde_json::Map<String, serde_json::Value>,
+    fields: [(&str, &mut Series); N],
+    step: f64,
+    what: &str,
+) -> anyhow::Result<()> {
+    for (key, points) in fields {
+        if let Some(v) = number(obj, key, what)?.filter(|v| v.is_finite()) {
+            points.push((step, v));
+        }
+    }
+    Ok(())
+}
+
+/// One curve of a panel: legend text, points, colour, dashed or solid, with dots at its points or not.
+struct Line<'a> {
+    name: String,
+    points: &'a Series,
+    color: RGBColor,
+    dashed: bool,
+    dots: bool,
+}
+
+/// A panel: title, y-axis label, y scale, curves, and what to say when it has no points.
+struct Panel<'a> {
+    title: &'static str,
+    y_label: &'static str,
+    log: bool,
+    /// A fixed y range (the cosine panel); None fits the data.
+    y_range: Option<(f64, f64)>,
+    lines: Vec<Line<'a>>,
+    empty: &'static str,
+}
+
+fn panels<'a>(runs: &'a [Run]) -> Vec<Panel<'a>> {
+    let many = runs.len() > 1;
+    let name = |r: &Run, what: &str| if many { format!("{}: {what}", r.label) } else { what.to_string() };
+    let mut p = vec![
+        Panel {
+            title: "training loss",
+            y_label: "loss",
+            log: true,
+            y_range: None,
+            lines: vec![],
+            empty: "no training points",
+        },
+        Panel {
+            title: "held-out flow loss",
+            y_label: "flow loss (velocity MSE)",
+            log: true,
+            y_range: None,
+            lines: vec![],
+            empty: "no eval points (set run.eval_every and data.held_out_every)",
+        },
+        Panel {
+            title: "held-out condition cosine cos(predicted, true O^c)",
+            y_label: "cosine",
+            log: false,
+            y_range: Some((-1.05, 1.05)),
+            lines: vec![],
+            empty: "no eval points with conditions (stage II / WoG runs with run.eval_every)",
+        },
+        Panel {
+            title: "learning rate",
+            y_label: "lr",
+            log: false,
+            y_range: None,
+            lines: vec![],
+            empty: "no training points",
+        },
+        Panel {
+            title: "gradient norm (before clipping)",
+            y_label: "‖g‖₂",
+            log: true,
+            y_range: None,
+            lines: vec![],
+            empty: "no training points",
+        },
+        Panel {
+            title: "throughput",
+            y_label: "samples/s",
+            log: false,
+            y_range: None,
+            lines: vec![],
+            empty: "no training points",
+        },
+    ];
+    for (r, &color) in runs.iter().zip(PALETTE.iter()) {
+        let c = &r.curves;
+        let line = |what: &str, points, dashed, dots| Line { name: name(r, what), points, color, dashed, dots };
+        p[0].lines.push(line("flow (velocity MSE)", &c.flow, false, false));
+        p[0].lines.push(line("condition (1 − cos)", &c.condition, true, false));
+        p[1].lines.push(line("from z", &c.eval_flow, false, true));
+        p[1].lines.push(line("with the true O^c", &c.eval_future, true, true));
+        p[2].lines.push(line("predicted vs true O^c", &c.eval_cos, false, true));
+        p[3].lines.push(line("lr", &c.lr, false, false));
+        p[4].lines.push(line("grad norm", &c.grad_norm, false, false));
+        p[5].lines.push(line("samples/s", &c.samples_per_s, false, false));
+    }
+    for panel in &mut p {
+        panel.lines.retain(|l| l.points.iter().any(|q| !panel.log || q.1 > 0.0));
+    }
+    p
+}
+
 /// Step range over every curve, widened to a non-empty interval.
-fn step_range(c: &Curves) -> (f64, f64) {
-    let all = [&c.loss, &c.flow, &c.condition, &c.lr, &c.grad_norm, &c.eval_cos, &c.eval_flow];
-    let (lo, hi) = all
+fn step_range(runs: &[Run]) -> (f64, f64) {
+    let (lo, hi) = runs
         .iter()
+        .flat_map(|r| {
+            let c = &r.curves;
+            [&c.flow, &c.condition, &c.lr, &c.grad_norm, &c.samples_per_s, &c.eval_flow, &c.eval_future, &c.eval_cos]
+        })
         .flat_map(|s| s.iter().map(|p| p.0))
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)));
     if hi > lo {
-        (lo, hi)
+        (lo.min(0.0), hi)
     } else {
         (lo - 1.0, lo + 1.0)
     }
 }
 
-/// Positive finite values only (the log panels), with the y range widened to whole decades.
-fn log_range(series: &[&Vec<(f64, f64)>]) -> Option<(f64, f64)> {
-    let (lo, hi) = series
-        .iter()
-        .flat_map(|s| s.iter().map(|p| p.1))
-        .filter(|v| v.is_finite() && *v > 0.0)
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
-    if !lo.is_finite() {
-        return None;
+/// The y range of a panel's points: a log range (see below), or a linear one from 0 (throughput) padded above.
+fn y_range(panel: &Panel) -> (f64, f64) {
+    if let Some(r) = panel.y_range {
+        return r;
     }
-    let (lo, hi) = (10f64.powf(lo.log10().floor()), 10f64.powf(hi.log10().ceil()));
-    Some(if hi > lo { (lo, hi) } else { (lo, lo * 10.0) })
+    let (lo, hi) = panel
+        .lines
+        .iter()
+        .flat_map(|l| l.points.iter().map(|p| p.1))
+        .filter(|v| !panel.log || *v > 0.0)
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    if panel.log {
+        // Out to the next decade where it is near (plotters labels decades and what lies between them), else a
+        // 15 % margin; at least a tenfold span.
+        let (down, up) = (10f64.powf(lo.log10().floor()), 10f64.powf(hi.log10().ceil()));
+        let mut lo = if lo / down < 3.0 { down } else { lo / 1.15 };
+        let mut hi = if up / hi < 3.0 { up } else { hi * 1.15 };
+        if hi / lo < 10.0 {
+            let mid = (lo * hi).sqrt();
+            (lo, hi) = (mid / 10f64.sqrt(), mid * 10f64.sqrt());
+        }
+        (lo, hi)
+    } else {
+        (0.0, if hi > 0.0 { hi * 1.1 } else { 1.0 })
+    }
 }
 
-fn positive(points: &[(f64, f64)]) -> impl Iterator<Item = (f64, f64)> + '_ {
-    points.iter().copied().filter(|p| p.1.is_finite() && p.1 > 0.0)
+/// Tick labels: plain decimals for moderate magnitudes, scientific notation otherwise.
+fn tick(v: f64) -> String {
+    let a = v.abs();
+    if a == 0.0 {
+        "0".into()
+    } else if !(1e-2..1e5).contains(&a) {
+        format!("{v:.0e}")
+    } else if a >= 100.0 {
+        format!("{v:.0}")
+    } else {
+        let s = format!("{v:.3}");
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    }
 }
 
 type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+type DrawResult = Result<(), DrawingAreaErrorKind<<BitMapBackend<'static> as DrawingBackend>::ErrorType>>;
 
-fn draw(c: &Curves, out: &Path) -> anyhow::Result<()> {
+fn draw(runs: &[Run], title: &str, out: &Path) -> anyhow::Result<()> {
     let fail = |e: &dyn std::fmt::Display| anyhow!("{}: cannot draw the plot ({e})", out.display());
-    let root = BitMapBackend::new(out, (WIDTH, PANELS * PANEL_HEIGHT)).into_drawing_area();
+    let root = BitMapBackend::new(out, (WIDTH, HEIGHT)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| fail(&e))?;
-    let panels = root.split_evenly((PANELS as usize, 1));
-    let x = step_range(c);
-    tracing::info!("steps {} .. {}", x.0, x.1);
-
-    let losses: [(&str, &Vec<(f64, f64)>, RGBColor); 3] =
-        [("loss", &c.loss, BLUE), ("flow", &c.flow, RED), ("condition", &c.condition, DARK_GREEN)];
-    log_panel(&panels[0], x, &losses, &[("eval flow_from_z", &c.eval_flow, MAGENTA)]).map_err(|e| fail(&e))?;
-    log_panel(&panels[1], x, &[("lr", &c.lr, BLACK)], &[]).map_err(|e| fail(&e))?;
-    log_panel(&panels[2], x, &[("grad_norm", &c.grad_norm, ORANGE)], &[]).map_err(|e| fail(&e))?;
-    cos_panel(&panels[3], x, &c.eval_cos).map_err(|e| fail(&e))?;
+    let (head, body) = root.split_vertically(TITLE_HEIGHT);
+    head.titled(title, ("sans-serif", 26).into_font().style(FontStyle::Bold)).map_err(|e| fail(&e))?;
+    let areas = body.split_evenly((ROWS as usize, 2));
+    let x = step_range(runs);
+    for (panel, area) in panels(runs).iter().zip(areas.iter()) {
+        draw_panel(area, x, panel).map_err(|e| fail(&e))?;
+    }
     root.present().map_err(|e| fail(&e))?;
     Ok(())
 }
 
-type DrawResult = Result<(), DrawingAreaErrorKind<<BitMapBackend<'static> as DrawingBackend>::ErrorType>>;
+fn draw_panel(area: &Area, x: (f64, f64), panel: &Panel) -> DrawResult {
+    let (lo, hi) = if panel.lines.is_empty() { (0.0, 1.0) } else { y_range(panel) };
+    let mut builder = ChartBuilder::on(area);
+    builder
+        .margin(14)
+        .caption(panel.title, ("sans-serif", 20))
+        .x_label_area_size(42)
+        .y_label_area_size(78);
+    if panel.log && !panel.lines.is_empty() {
+        let mut chart = builder.build_cartesian_2d(x.0..x.1, (lo..hi).log_scale())?;
+        mesh(&mut chart, panel)?;
+        draw_lines(&mut chart, &panel.lines)?;
+    } else {
+        let mut chart = builder.build_cartesian_2d(x.0..x.1, lo..hi)?;
+        mesh(&mut chart, panel)?;
+        if panel.lines.is_empty() {
+            let text = ("sans-serif", 17).into_font().color(&GREY).pos(Pos::new(HPos::Center, VPos::Center));
+            chart.draw_series(std::iter::once(Text::new(panel.empty, ((x.0 + x.1) / 2.0, (lo + hi) / 2.0), text)))?;
+            return Ok(());
+        }
+        draw_lines(&mut chart, &panel.lines)?;
+    }
+    Ok(())
+}
 
-/// A framed panel with a log y axis: `lines` drawn as polylines, `dots` as filled circles.
-fn log_panel(
-    area: &Area,
-    x: (f64, f64),
-    lines: &[(&str, &Vec<(f64, f64)>, RGBColor)],
-    dots: &[(&str, &Vec<(f64, f64)>, RGBColor)],
-) -> DrawResult {
-    let all: Vec<&Vec<(f64, f64)>> = lines.iter().chain(dots).map(|s| s.1).collect();
-    let Some((lo, hi)) = log_range(&all) else {
-        return frame_only(area);
-    };
-    for (name, points, _) in lines.iter().chain(dots) {
-        let (n, min, max) = positive(points)
-            .fold((0, f64::INFINITY, f64::NEG_INFINITY), |(n, a, b), p| (n + 1, a.min(p.1), b.max(p.1)));
-        if n > 0 {
-            tracing::info!("{name}: {n} points, {min:.4e} .. {max:.4e}");
+fn mesh<'a, X, Y>(chart: &mut ChartContext<'a, BitMapBackend<'a>, Cartesian2d<X, Y>>, panel: &Panel) -> DrawResult
+where
+    X: Ranged<ValueType = f64> + ValueFormatter<f64>,
+    Y: Ranged<ValueType = f64> + ValueFormatter<f64>,
+{
+    let y_desc = if panel.log { format!("{} (log scale)", panel.y_label) } else { panel.y_label.to_string() };
+    let mut mesh = chart.configure_mesh();
+    if panel.lines.is_empty() {
+        mesh.y_labels(0); // no numbers on an axis without data
+    }
+    mesh.x_desc("optimizer step")
+        .y_desc(y_desc)
+        .x_max_light_lines(1)
+        .x_label_formatter(&|v: &f64| tick(*v))
+        .y_label_formatter(&|v: &f64| tick(*v))
+        .label_style(("sans-serif", 14))
+        .axis_desc_style(("sans-serif", 15))
+        .light_line_style(RGBColor(235, 235, 235))
+        .bold_line_style(RGBColor(210, 210, 210))
+        .draw()
+}
+
+fn draw_lines<'a, X, Y>(chart: &mut ChartContext<'a, BitMapBackend<'a>, Cartesian2d<X, Y>>, lines: &[Line]) -> DrawResult
+where
+    X: Ranged<ValueType = f64>,
+    Y: Ranged<ValueType = f64>,
+{
+    for l in lines {
+        let color = l.color;
+        let style = color.stroke_width(2);
+        let pts = l.points.iter().copied();
+        let anno = if l.dashed {
+            chart.draw_series(DashedLineSeries::new(pts, 8, 5, style))?
+        } else {
+            chart.draw_series(LineSeries::new(pts, style))?
+        };
+        // A dashed curve's legend sample has a gap; one element type for both.
+        let (a, b) = if l.dashed { (8, 14) } else { (11, 11) };
+        anno.label(l.name.clone()).legend(move |(x, y)| {
+            EmptyElement::at((x, y))
+                + PathElement::new(vec![(0, 0), (a, 0)], color.stroke_width(2))
+                + PathElement::new(vec![(b, 0), (22, 0)], color.stroke_width(2))
+        });
+        if l.dots {
+            chart.draw_series(l.points.iter().map(|&p| Circle::new(p, 4, color.filled())))?;
         }
     }
-    let mut chart = ChartBuilder::on(area).margin(12).build_cartesian_2d(x.0..x.1, (lo..hi).log_scale())?;
-    let mut decade = lo;
-    while decade <= hi * 1.0001 {
-        chart.draw_series(LineSeries::new([(x.0, decade), (x.1, decade)], GRID))?;
-        decade *= 10.0;
-    }
-    for (_, points, color) in lines {
-        chart.draw_series(LineSeries::new(positive(points), color.stroke_width(2)))?;
-    }
-    for (_, points, color) in dots {
-        chart.draw_series(positive(points).map(|p| Circle::new(p, 4, color.filled())))?;
-    }
-    chart.draw_series([Rectangle::new([(x.0, lo), (x.1, hi)], BLACK.stroke_width(1))])?;
-    Ok(())
-}
-
-/// The eval panel: cosine in [-1, 1] on a linear axis.
-fn cos_panel(area: &Area, x: (f64, f64), points: &[(f64, f64)]) -> DrawResult {
-    let mut chart = ChartBuilder::on(area).margin(12).build_cartesian_2d(x.0..x.1, -1.05f64..1.05f64)?;
-    for y in [-1.0, -0.5, 0.0, 0.5, 1.0] {
-        chart.draw_series(LineSeries::new([(x.0, y), (x.1, y)], GRID))?;
-    }
-    let finite = || points.iter().copied().filter(|p| p.1.is_finite());
-    chart.draw_series(LineSeries::new(finite(), MAGENTA.stroke_width(2)))?;
-    chart.draw_series(finite().map(|p| Circle::new(p, 4, MAGENTA.filled())))?;
-    chart.draw_series([Rectangle::new([(x.0, -1.05), (x.1, 1.05)], BLACK.stroke_width(1))])?;
-    if let (Some(first), Some(last)) = (finite().next(), finite().last()) {
-        tracing::info!(
-            "eval condition_cos_mean: {:.4} at step {} .. {:.4} at step {}",
-            first.1,
-            first.0,
-            last.1,
-            last.0
-        );
-    }
-    Ok(())
-}
-
-/// A panel whose curves have no positive value: an empty frame, so the layout stays the same.
-fn frame_only(area: &Area) -> DrawResult {
-    let (w, h) = area.dim_in_pixel();
-    area.draw(&Rectangle::new([(12, 12), (w as i32 - 12, h as i32 - 12)], BLACK.stroke_width(1)))
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(RGBColor(180, 180, 180))
+        .label_font(("sans-serif", 14))
+        .draw()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn tmp_dir(name: &str) -> std::path::PathBuf {
+    fn tmp_dir(name: &str) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("wog-plot-{name}-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         dir
     }
 
-    #[test]
-    fn writes_a_png_of_the_expected_size_with_curves() {
-        let dir = tmp_dir("ok");
-        let metrics = dir.join("metrics.jsonl");
+    fn write_run(dir: &Path, scale: f64, with_eval: bool) {
+        std::fs::create_dir_all(dir).unwrap();
         let mut lines = String::new();
-        for step in 0..60u32 {
+        for step in (10..=600u32).step_by(10) {
             let s = f64::from(step);
-            let condition = if step < 10 { "null".to_string() } else { format!("{}", 0.5 / (1.0 + s)) };
+            let condition = if step < 100 { "null".to_string() } else { format!("{}", 0.5 / (1.0 + s / 50.0)) };
             lines.push_str(&format!(
-                "{{\"step\":{step},\"loss\":{},\"flow\":{},\"condition\":{condition},\"lr\":{},\"grad_norm\":{}}}\n",
-                2.0 / (1.0 + s),
-                1.5 / (1.0 + s),
-                1e-4 * (s + 1.0).min(10.0) / 10.0,
-                3.0 + (s * 0.3).sin()
+                "{{\"step\":{step},\"loss\":{},\"flow\":{},\"condition\":{condition},\"lr\":{},\"grad_norm\":{},\
+                 \"samples_per_s\":{}}}\n",
+                scale * 2.0 / (1.0 + s / 50.0),
+                scale * 1.5 / (1.0 + s / 50.0),
+                3e-4 * (s / 100.0).min(1.0),
+                3.0 + (s * 0.03).sin(),
+                200.0 + 10.0 * (s * 0.1).cos()
             ));
-            if step % 20 == 19 {
+            if with_eval && step % 200 == 0 {
                 lines.push_str(&format!(
-                    "{{\"step\":{step},\"eval\":{{\"condition_cos_mean\":{},\"flow_from_z\":{}}}}}\n",
-                    s / 100.0,
-                    1.0 / (1.0 + s)
+                    "{{\"step\":{step},\"eval\":{{\"condition_cos_mean\":{},\"flow_from_z\":{},\"flow_with_future\":{}}}}}\n",
+                    s / 1000.0,
+                    scale / (1.0 + s / 100.0),
+                    scale / (2.0 + s / 100.0)
                 ));
             }
         }
-        std::fs::write(&metrics, lines).unwrap();
+        std::fs::write(dir.join("metrics.jsonl"), lines).unwrap();
+        std::fs::write(dir.join("config.resolved.toml"), "name = \"metaworld-vanilla\"\n[model]\nname = \"wog-metaworld-fast\"\n")
+            .unwrap();
+    }
+
+    fn count(img: &image::RgbImage, rgb: [u8; 3], x0: u32, y0: u32) -> usize {
+        let (w, h) = (WIDTH / 2, ROW_HEIGHT);
+        img.enumerate_pixels()
+            .filter(|(x, y, p)| (x0..x0 + w).contains(x) && (y0..y0 + h).contains(y) && p.0 == rgb)
+            .count()
+    }
+
+    /// Dark pixels (text, axes) in a band of the image: text rendered means many of them.
+    fn dark(img: &image::RgbImage, y0: u32, y1: u32) -> usize {
+        img.enumerate_pixels().filter(|(_, y, p)| (y0..y1).contains(y) && p.0.iter().all(|&c| c < 90)).count()
+    }
+
+    #[test]
+    fn draws_titled_panels_with_text_curves_and_legends() {
+        let dir = tmp_dir("ok");
+        let (a, b) = (dir.join("vanilla"), dir.join("wog"));
+        write_run(&a, 1.0, true);
+        write_run(&b, 0.7, false);
         let out = dir.join("sub").join("curves.png");
-        let _ = std::fs::remove_file(&out);
-        run(&metrics, &out).unwrap();
-        assert!(out.is_file(), "{} was not written", out.display());
+        run(&[a.clone()], &out, None).unwrap();
         let img = image::open(&out).unwrap().to_rgb8();
-        assert_eq!(img.dimensions(), (WIDTH, PANELS * PANEL_HEIGHT));
-        // The loss panel holds blue pixels (the loss curve), the eval panel magenta ones.
-        let count = |rgb: [u8; 3], y0: u32, y1: u32| {
-            img.enumerate_pixels().filter(|(_, y, p)| (y0..y1).contains(y) && p.0 == rgb).count()
-        };
-        assert!(count([0, 0, 255], 0, PANEL_HEIGHT) > 100, "no loss curve drawn");
-        assert!(count([200, 0, 200], 3 * PANEL_HEIGHT, 4 * PANEL_HEIGHT) > 20, "no eval curve drawn");
+        assert_eq!(img.dimensions(), (WIDTH, HEIGHT));
+        // The title band holds text (a blank band would be all white).
+        assert!(dark(&img, 0, TITLE_HEIGHT) > 300, "no title drawn");
+        let blue = [31, 119, 180];
+        let row = |r: u32| TITLE_HEIGHT + r * ROW_HEIGHT;
+        assert!(count(&img, blue, 0, row(0)) > 300, "no training loss curve");
+        assert!(count(&img, blue, WIDTH / 2, row(0)) > 50, "no held-out flow points");
+        assert!(count(&img, blue, 0, row(1)) > 50, "no cosine points");
+        // Two runs: the second run's colour appears in the training loss panel; its missing eval points are
+        // not drawn there.
+        run(&[a, b], &out, None).unwrap();
+        let img = image::open(&out).unwrap().to_rgb8();
+        let red = [214, 39, 40];
+        assert!(count(&img, red, 0, row(0)) > 300, "second run's loss curve missing");
+        assert!(count(&img, red, 0, row(1)) < 40, "a run without eval points drew cosine points");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_run_without_eval_points_says_so_in_the_panel() {
+        let dir = tmp_dir("noeval");
+        let a = dir.join("vanilla");
+        write_run(&a, 1.0, false);
+        let out = dir.join("curves.png");
+        run(&[a.clone()], &out, None).unwrap();
+        let with_text = image::open(&out).unwrap().to_rgb8();
+        // The "no eval points" message is grey text in the middle of the held-out panel.
+        let grey = count(&with_text, [GREY.0, GREY.1, GREY.2], WIDTH / 2, TITLE_HEIGHT);
+        assert!(grey > 100, "the empty held-out panel says nothing ({grey} grey pixels)");
+        assert_eq!(default_title(&[load(&a).unwrap()]), "vanilla — metaworld-vanilla (wog-metaworld-fast), 600 steps");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn ticks_read_as_numbers() {
+        assert_eq!(tick(0.0), "0");
+        assert_eq!(tick(0.25), "0.25");
+        assert_eq!(tick(3000.0), "3000");
+        assert_eq!(tick(3e-4), "3e-4");
+        assert_eq!(tick(1.0), "1");
     }
 
     #[test]
@@ -282,17 +595,18 @@ mod tests {
         let dir = tmp_dir("bad");
         let metrics = dir.join("metrics.jsonl");
         let out = dir.join("curves.png");
+        let runs = [metrics.clone()];
         std::fs::write(&metrics, "{\"step\":0,\"loss\":1.0}\nnot json\n").unwrap();
-        let err = run(&metrics, &out).unwrap_err().to_string();
+        let err = run(&runs, &out, None).unwrap_err().to_string();
         assert!(err.contains("metrics.jsonl:2") && err.contains("JSON"), "{err}");
         std::fs::write(&metrics, "{\"step\":0,\"loss\":\"high\"}\n").unwrap();
-        let err = run(&metrics, &out).unwrap_err().to_string();
+        let err = run(&runs, &out, None).unwrap_err().to_string();
         assert!(err.contains("metrics.jsonl:1") && err.contains("`loss`"), "{err}");
         std::fs::write(&metrics, "{\"loss\":1.0}\n").unwrap();
-        let err = run(&metrics, &out).unwrap_err().to_string();
+        let err = run(&runs, &out, None).unwrap_err().to_string();
         assert!(err.contains("`step`"), "{err}");
         std::fs::write(&metrics, "\n").unwrap();
-        assert!(run(&metrics, &out).unwrap_err().to_string().contains("no metrics"));
+        assert!(run(&runs, &out, None).unwrap_err().to_string().contains("no metrics"));
         assert!(!out.exists());
         std::fs::remove_dir_all(&dir).unwrap();
     }

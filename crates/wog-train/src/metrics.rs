@@ -38,7 +38,9 @@ impl Metrics {
         let bar =
             if std::env::var_os("WOG_NO_PROGRESS").is_some() { ProgressBar::hidden() } else { ProgressBar::new(total) };
         bar.set_style(
-            ProgressStyle::with_template("{spinner} [{elapsed_precise} ETA {eta_precise}] {bar:30} {pos}/{len} {msg}")
+            ProgressStyle::with_template(
+                "{prefix} [{elapsed_precise} ETA {eta_precise}] {bar:30} {pos}/{len} steps | {msg}",
+            )
                 .expect("valid template"),
         );
         bar.set_position(start);

@@ -175,9 +175,13 @@ impl Trainer {
         // Rank 0 alone writes metrics (the others' Metrics is None).
         let mut metrics =
             if main { Some(Metrics::open(&self.cfg.run.out_dir, total, self.step, self.resumed_from)?) } else { None };
+        if let Some(m) = &metrics {
+            m.bar.set_prefix(self.cfg.name.clone());
+        }
         let metrics_path = self.cfg.run.out_dir.join("metrics.jsonl");
         let names = self.source.dataset_names();
         let mut losses = Vec::new();
+        let mut sps_smooth = 0.0f64;
         let stop_at = self.cfg.run.stop_after.map(|n| (self.step + n as u64).min(total)).unwrap_or(total);
         let mut last_ckpt = None;
         let kind = compute_kind(&self.cfg.run.dtype)?;
@@ -257,8 +261,11 @@ impl Trainer {
                 }))?;
             }
             if let Some(metrics) = metrics.as_mut() {
+                // Smoothed over ~20 steps so the bar's number is readable.
+                sps_smooth = if sps_smooth > 0.0 { 0.95 * sps_smooth + 0.05 * samples / dt } else { samples / dt };
                 metrics.bar.set_position(self.step);
-                metrics.bar.set_message(format!("loss {l_tot:.4} lr {lr:.2e}"));
+                let cond = l_cond.map(|c| format!(" condition {c:.4}")).unwrap_or_default();
+                metrics.bar.set_message(format!("flow {l_flow:.4}{cond} | {sps_smooth:.0} samples/s | lr {lr:.2e}"));
             }
             if self.cfg.run.eval_every > 0 && self.step % self.cfg.run.eval_every as u64 == 0 {
                 // Every rank evaluates its shard of the held-out batches (averaged over ranks); rank 0 logs.

@@ -56,3 +56,30 @@ def test_offline_table_lists_each_checkpoint_with_its_spread():
     lines = [line for line in md.splitlines() if line.startswith("| ")]
     assert lines[1] == "| wog | 0.4000 ± 0.1414 | 0.6000 ± 0.1414 | 0.7000 ± 0.1414 | 0.500 / 0.900 | 0.6000 ± 0.1414 |"
     assert lines[2] == "| vanilla | 0.2500 | - | - | - | - |"
+
+
+def test_progress_lines_read_the_running_jobs_files(tmp_path):
+    run = tmp_path / "vanilla"
+    assert bench_sim.train_progress(run, 3000) == "starting"
+    run.mkdir()
+    rows = [{"step": 10 * i, "flow": 1.0 / i, "samples_per_s": 200.0, "step_s": 0.16} for i in range(1, 31)]
+    rows.insert(5, {"step": 55, "eval": {"flow_from_z": 0.3}})
+    (run / "metrics.jsonl").write_text("".join(bench_sim.json.dumps(r) + "\n" for r in rows))
+    line = bench_sim.train_progress(run, 3000)
+    # 2700 steps left at 0.16 s each: 7.2 minutes.
+    assert line == "step 300/3000, 200 samples/s, flow 0.033, ETA 7.2 min", line
+    ev = tmp_path / "ck" / "eval"
+    ev.parent.mkdir()
+    assert bench_sim.eval_progress(ev) == "starting"
+    (ev.parent / "eval.eval.log").write_text("connected to ws://...\n[none] reach-v3                   3/10  (12.0 s)\n")
+    assert bench_sim.eval_progress(ev).startswith("[none] reach-v3") and "3/10" in bench_sim.eval_progress(ev)
+
+
+def test_run_jobs_reports_progress_while_jobs_run(capsys, monkeypatch):
+    import time as _time
+    monkeypatch.delenv("WOG_NO_PROGRESS", raising=False)
+    got = bench_sim.run_jobs({"a": ([], lambda: (_time.sleep(0.35), 1)[1]), "b": (["a"], lambda: 2)}, 1,
+                             {"a": lambda: "step 5/10"}, every=0.1)
+    assert got == {"a": 1, "b": 2}
+    out = capsys.readouterr().out
+    assert "a: step 5/10  (0/2 done)" in out, out
