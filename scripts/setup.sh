@@ -6,7 +6,7 @@ cd "$root"
 
 need_apt=()
 for p in pkg-config clang libavcodec-dev libavformat-dev libavutil-dev libswscale-dev libavfilter-dev libavdevice-dev ffmpeg \
-         libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6 fonts-dejavu-core; do
+         libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6 fonts-dejavu-core chromium; do
   dpkg -s "$p" >/dev/null 2>&1 || need_apt+=("$p")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then

@@ -34,6 +34,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import report  # noqa: E402
 import stats  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -436,8 +437,10 @@ def main() -> None:
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     (out / "results.md").write_text(md)
     bar_chart(summary, tasks, conditions, out / "results.png")
+    page = report.write_comparison_report(out, md, {**{f"{v} seed {seed}": ckpts[v][i] / "eval" for i, seed in
+                                                        enumerate(seeds) for v in variants}, "expert": out / "expert"})
     print(md)
-    log(f"table {out / 'results.md'}, chart {out / 'results.png'}, raw {out / 'summary.json'}")
+    log(f"table {out / 'results.md'}, chart {out / 'results.png'}, raw {out / 'summary.json'}, page {page}")
 
 
 if __name__ == "__main__":

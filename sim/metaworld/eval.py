@@ -38,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 
+import report  # noqa: E402
 import simlib  # noqa: E402
 
 
@@ -242,8 +243,9 @@ def main(argv=None) -> int:
     (args.out / "results.json").write_text(json.dumps(results, indent=2))
     md = markdown(results, [t for t, _ in tasks], f"Meta-World closed-loop success: {policy_name}")
     (args.out / "results.md").write_text(md)
+    page = report.write_eval_report(args.out)
     print(md)
-    print(f"wrote {args.out / 'results.json'} and {args.out / 'results.md'}")
+    print(f"wrote {args.out / 'results.json'}, {args.out / 'results.md'} and {page} (open it in a browser)")
     return 0
 
 
