@@ -184,7 +184,11 @@ fn main() {
     match &log_file {
         Some((_, f)) => {
             let f = f.try_clone().expect("a log file handle can be cloned");
-            tracing_subscriber::fmt().with_env_filter(filter()).with_ansi(false).with_writer(std::sync::Mutex::new(f)).init()
+            tracing_subscriber::fmt()
+                .with_env_filter(filter())
+                .with_ansi(false)
+                .with_writer(std::sync::Mutex::new(f))
+                .init()
         }
         None => tracing_subscriber::fmt().with_env_filter(filter()).with_writer(std::io::stderr).init(),
     }
@@ -242,10 +246,9 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Serve(args) => serve::run(args),
         Cmd::Probe { checkpoint, dataset, every, seed, json } => {
-            let (policy, ck) = wog_train::load_policy(&checkpoint, wog_nn::Device::Cpu)?;
-            let norm = wog_train::lerobot::ActionNorm::from_checkpoint(&ck)?;
+            let policy = wog_policy::TrainedPolicy::load(&checkpoint, "cpu", "f32")?;
             let targets = wog_train::probe::metaworld_targets();
-            let r = wog_train::probe::run(&policy, norm.as_ref(), &dataset, &targets, every, seed)?;
+            let r = wog_train::probe::run(&policy.model(), policy.norm(), &dataset, &targets, every, seed)?;
             print!("{}", wog_train::probe::markdown(&r));
             if let Some(p) = json {
                 std::fs::write(&p, serde_json::to_string_pretty(&r)?)?;

@@ -101,8 +101,11 @@ pub fn run(runs: &[PathBuf], out: &Path, title: Option<&str>) -> anyhow::Result<
 }
 
 fn load(path: &Path) -> anyhow::Result<Run> {
-    let (dir, metrics) =
-        if path.is_dir() { (path.to_path_buf(), path.join("metrics.jsonl")) } else { (parent(path), path.to_path_buf()) };
+    let (dir, metrics) = if path.is_dir() {
+        (path.to_path_buf(), path.join("metrics.jsonl"))
+    } else {
+        (parent(path), path.to_path_buf())
+    };
     let text = std::fs::read_to_string(&metrics).with_context(|| format!("{}: cannot read", metrics.display()))?;
     let curves = parse(&text, &metrics)?;
     let label = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| dir.display().to_string());
@@ -410,11 +413,7 @@ fn draw(runs: &[Run], title: &str, out: &Path) -> anyhow::Result<()> {
 fn draw_panel(area: &Area, x: (f64, f64), panel: &Panel) -> DrawResult {
     let (lo, hi) = if panel.lines.is_empty() { (0.0, 1.0) } else { y_range(panel) };
     let mut builder = ChartBuilder::on(area);
-    builder
-        .margin(14)
-        .caption(panel.title, ("sans-serif", 20))
-        .x_label_area_size(42)
-        .y_label_area_size(78);
+    builder.margin(14).caption(panel.title, ("sans-serif", 20)).x_label_area_size(42).y_label_area_size(78);
     if panel.log && !panel.lines.is_empty() {
         let mut chart = builder.build_cartesian_2d(x.0..x.1, (lo..hi).log_scale())?;
         mesh(&mut chart, panel)?;
@@ -454,7 +453,10 @@ where
         .draw()
 }
 
-fn draw_lines<'a, X, Y>(chart: &mut ChartContext<'a, BitMapBackend<'a>, Cartesian2d<X, Y>>, lines: &[Line]) -> DrawResult
+fn draw_lines<'a, X, Y>(
+    chart: &mut ChartContext<'a, BitMapBackend<'a>, Cartesian2d<X, Y>>,
+    lines: &[Line],
+) -> DrawResult
 where
     X: Ranged<ValueType = f64>,
     Y: Ranged<ValueType = f64>,
@@ -523,8 +525,11 @@ mod tests {
             }
         }
         std::fs::write(dir.join("metrics.jsonl"), lines).unwrap();
-        std::fs::write(dir.join("config.resolved.toml"), "name = \"metaworld-vanilla\"\n[model]\nname = \"wog-metaworld-fast\"\n")
-            .unwrap();
+        std::fs::write(
+            dir.join("config.resolved.toml"),
+            "name = \"metaworld-vanilla\"\n[model]\nname = \"wog-metaworld-fast\"\n",
+        )
+        .unwrap();
     }
 
     fn count(img: &image::RgbImage, rgb: [u8; 3], x0: u32, y0: u32) -> usize {

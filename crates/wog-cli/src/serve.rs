@@ -1,159 +1,11 @@
-//! `wog serve`: a trained checkpoint behind wog-serve's openpi-compatible websocket server, and the backend
-//! `wog act` shares (so a one-off prediction un-normalises exactly as the server does).
+//! `wog serve` and `wog act`: argument parsing and printing around [`wog_policy::TrainedPolicy`], which both
+//! use (so a one-off prediction un-normalises exactly as the server does).
 
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
-use wog_model::Policy;
-use wog_nn::{Kind, Tensor};
-use wog_serve::{ActionChunk, ImageU8, Observation, PolicyBackend, ServeConfig, ServerMetadata};
-use wog_train::lerobot::ActionNorm;
-
-/// A loaded checkpoint as a [`PolicyBackend`]: one `act_batch_seeded` per fused batch (each row's noise from its
-/// observation's `noise_seed`, so fusing requests never changes an answer), then per-chunk un-normalisation with
-/// the checkpoint's `norm_stats.json` when it has one.
-pub struct WogBackend {
-    /// libtorch modules are not `Sync`; the server calls from one inference thread, the lock only makes it sound.
-    policy: Mutex<Policy>,
-    norm: Option<ActionNorm>,
-    meta: ServerMetadata,
-    /// Compute dtype of inference: f32, or bf16 by libtorch's autocast from the f32 weights (as `run.dtype` trains).
-    compute: Kind,
-    /// Forward passes run and observations answered (for tests and the benchmark).
-    calls: AtomicUsize,
-    rows: AtomicUsize,
-}
-
-/// The seed an observation without `noise_seed` gets here: the server's default for the first request of its first
-/// connection, so `wog act` answers exactly what a fresh `wog serve` answers its first request.
-pub fn default_seed() -> u64 {
-    wog_serve::request_seed(ServeConfig::default().noise_seed, 0, 0)
-}
-
-impl WogBackend {
-    /// Loads `checkpoint` (a checkpoint folder, its `checkpoints/` parent or a run's out_dir) on `device`, to
-    /// infer in `dtype` (`f32` or `bf16`).
-    pub fn load(checkpoint: &Path, device: &str, dtype: &str) -> Result<Self> {
-        let compute = wog_nn::autocast::compute_kind(dtype)
-            .ok_or_else(|| anyhow::anyhow!("--dtype: got `{dtype}`, expected f32 or bf16"))?;
-        let device = wog_nn::parse_device(device)?;
-        let (policy, ck) = wog_train::load_policy(checkpoint, device)
-            .with_context(|| format!("{}: cannot load the checkpoint", checkpoint.display()))?;
-        let norm = ActionNorm::from_checkpoint(&ck)?;
-        Ok(Self::from_policy(policy, norm).with_compute(compute))
-    }
-
-    /// Infers in `kind` (f32, or bf16 by autocast).
-    pub fn with_compute(self, kind: Kind) -> Self {
-        Self { compute: kind, ..self }
-    }
-
-    /// Wraps a policy already in memory (`norm`: how to un-normalise its chunks; `None` leaves them normalised).
-    pub fn from_policy(policy: Policy, norm: Option<ActionNorm>) -> Self {
-        let s = policy.cfg.vlm.image_size as usize;
-        let meta = ServerMetadata {
-            model: policy.cfg.name.clone(),
-            action_dim: policy.cfg.head.action_dim as usize,
-            action_horizon: policy.cfg.head.horizon as usize,
-            norm_key: norm.as_ref().map(|n| n.dataset.clone()),
-            image_size: Some((s, s)),
-            state_dim: policy.cfg.head.state_dim.map(|d| d as usize),
-            extras: vec![],
-        };
-        Self {
-            policy: Mutex::new(policy),
-            norm,
-            meta,
-            compute: Kind::Float,
-            calls: AtomicUsize::new(0),
-            rows: AtomicUsize::new(0),
-        }
-    }
-
-    /// (forward passes, observations answered) so far: rows / calls is the mean fused batch size.
-    #[cfg_attr(not(test), allow(dead_code))]
-    pub fn stats(&self) -> (usize, usize) {
-        (self.calls.load(Ordering::Relaxed), self.rows.load(Ordering::Relaxed))
-    }
-
-    /// Whether the chunks this backend returns are still in the normalised space (no `norm_stats.json`).
-    pub fn normalised(&self) -> bool {
-        self.norm.is_none()
-    }
-
-    /// The model's square input size.
-    pub fn image_size(&self) -> usize {
-        self.meta.image_size.map(|s| s.0).unwrap_or(0)
-    }
-
-    fn infer(&self, obs: &[Observation]) -> Result<Vec<ActionChunk>> {
-        let s = self.image_size();
-        let mut pixels = Vec::with_capacity(obs.len() * s * s * 3);
-        for (i, o) in obs.iter().enumerate() {
-            if o.image.height != s || o.image.width != s {
-                bail!("observation {i}: image is {}x{}, the model expects {s}x{s}", o.image.height, o.image.width);
-            }
-            pixels.extend_from_slice(&o.image.data);
-        }
-        let prompts: Vec<String> = obs.iter().map(|o| o.prompt.clone()).collect();
-        let seeds: Vec<u64> = obs.iter().map(|o| o.noise_seed.unwrap_or_else(default_seed)).collect();
-        let (h, d) = (self.meta.action_horizon, self.meta.action_dim);
-        let images = Tensor::from_slice(&pixels).view([obs.len() as i64, s as i64, s as i64, 3]);
-        let state = match self.meta.state_dim {
-            None => None,
-            Some(d) => {
-                let mut v = Vec::with_capacity(obs.len() * d);
-                for (i, o) in obs.iter().enumerate() {
-                    match &o.state {
-                        Some(st) if st.len() == d => v.extend_from_slice(st),
-                        Some(st) => {
-                            bail!("observation {i}: observation/state has {} values, the model takes {d}", st.len())
-                        }
-                        None => bail!("observation {i}: this model needs observation/state ({d} values)"),
-                    }
-                }
-                let norm = self.norm.as_ref().context("a state-input checkpoint needs its norm_stats.json")?;
-                norm.normalise_state(&mut v)?;
-                Some(Tensor::from_slice(&v).view([obs.len() as i64, d as i64]))
-            }
-        };
-        let out = {
-            let policy = self.policy.lock().map_err(|_| anyhow::anyhow!("the policy lock is poisoned"))?;
-            // Autocast is thread-local: it is switched on here, in the thread that runs the forward pass.
-            wog_nn::autocast::with_autocast(policy.device(), self.compute, || {
-                policy.act_batch_seeded(&images, state.as_ref(), &prompts, &seeds)
-            })??
-        };
-        self.calls.fetch_add(1, Ordering::Relaxed);
-        self.rows.fetch_add(obs.len(), Ordering::Relaxed);
-        let flat: Vec<f32> =
-            Vec::<f32>::try_from(&out.to_kind(Kind::Float).to_device(wog_nn::Device::Cpu).flatten(0, -1))?;
-        if flat.len() != obs.len() * h * d {
-            bail!("the policy returned {} values, expected {}x{h}x{d}", flat.len(), obs.len());
-        }
-        flat.chunks(h * d)
-            .map(|c| {
-                let mut c = c.to_vec();
-                if let Some(n) = &self.norm {
-                    n.unnormalise(&mut c)?;
-                }
-                ActionChunk::new(h, d, c).map_err(anyhow::Error::msg)
-            })
-            .collect()
-    }
-}
-
-impl PolicyBackend for WogBackend {
-    fn metadata(&self) -> ServerMetadata {
-        self.meta.clone()
-    }
-
-    /// All observations stacked into one [b, H, W, 3] uint8 tensor, one forward pass.
-    fn infer_batch(&self, obs: &[Observation]) -> std::result::Result<Vec<ActionChunk>, String> {
-        self.infer(obs).map_err(|e| format!("{e:#}"))
-    }
-}
+use std::sync::Arc;
+use wog_policy::TrainedPolicy;
+use wog_serve::{ImageU8, Observation, ServeConfig};
 
 /// Options of `wog serve`.
 #[derive(clap::Args)]
@@ -206,8 +58,9 @@ pub fn run(a: ServeArgs) -> Result<()> {
         wog_nn::set_num_threads(n);
     }
     tracing::info!("libtorch intra-op threads: {}", wog_nn::get_num_threads());
-    let backend = WogBackend::load(&a.checkpoint, &a.device, &a.dtype)?;
-    let meta = backend.metadata();
+    let backend = TrainedPolicy::load(&a.checkpoint, &a.device, &a.dtype)
+        .with_context(|| format!("{}: cannot load the checkpoint", a.checkpoint.display()))?;
+    let meta = backend.metadata().clone();
     let cfg = ServeConfig {
         host: a.host.clone(),
         port: a.port,
@@ -249,7 +102,8 @@ pub fn act(
     dtype: &str,
     seed: Option<u64>,
 ) -> Result<()> {
-    let backend = WogBackend::load(checkpoint, device, dtype)?;
+    let backend = TrainedPolicy::load(checkpoint, device, dtype)
+        .with_context(|| format!("{}: cannot load the checkpoint", checkpoint.display()))?;
     let s = backend.image_size();
     let img = ImageU8::load(image).map_err(anyhow::Error::msg)?;
     let img = if img.height != s || img.width != s {
@@ -266,7 +120,7 @@ pub fn act(
         img
     };
     let obs = Observation { image: img, wrist_image: None, state: None, prompt: prompt.to_string(), noise_seed: seed };
-    let chunk = backend.infer(std::slice::from_ref(&obs))?.remove(0);
+    let chunk = backend.act(&obs)?;
     let rows: Vec<&[f32]> = (0..chunk.horizon).map(|t| chunk.row(t)).collect();
     println!("{}", serde_json::to_string(&serde_json::json!({ "actions": rows, "normalised": backend.normalised() }))?);
     Ok(())
@@ -276,14 +130,16 @@ pub fn act(
 mod tests {
     //! Batching through the real server with a real (tiny, random) policy does not change any client's answer.
     use super::*;
-    use wog_serve::{ImageU8, PolicyClient};
+    use wog_model::Policy;
+    use wog_nn::Kind;
+    use wog_serve::{ActionChunk, PolicyClient};
 
     /// Batched kernels reassociate float sums (GEMM blocking for b = 1 vs b = 6, masked left padding of shorter
     /// prompts), so chunks agree to this absolute tolerance on normalised actions of magnitude ~1 (measured: at
     /// most 3.6e-7).
     const TOL: f32 = 1e-5;
 
-    fn backend() -> Arc<WogBackend> {
+    fn backend() -> Arc<TrainedPolicy> {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/models/tiny.toml");
         let cfg = wog_model::PolicyConfig::from_file(&path).unwrap();
         let policy = Policy::new(&cfg, wog_nn::Device::Cpu, 5).unwrap();
@@ -296,7 +152,7 @@ mod tests {
                 }
             }
         });
-        Arc::new(WogBackend::from_policy(policy, None))
+        Arc::new(TrainedPolicy::from_policy(policy, None))
     }
 
     fn observations() -> Vec<Observation> {
@@ -336,7 +192,7 @@ mod tests {
             // Without a noise_seed, the first request of the first connection gets `wog act`'s default seed.
             let unseeded = Observation { noise_seed: None, ..obs[0].clone() };
             let first = c.infer(&unseeded).await.unwrap().actions;
-            let direct = solo.infer(std::slice::from_ref(&unseeded)).unwrap().remove(0);
+            let direct = solo.act(&unseeded).unwrap();
             assert!(max_diff(&first, &direct) <= TOL, "default seed differs from wog act's");
             let mut alone = vec![];
             for o in &obs {
@@ -381,10 +237,10 @@ mod tests {
     #[test]
     fn bf16_inference_runs_in_bf16_and_stays_close_to_f32() {
         let obs = observations();
-        let f32_chunks = backend().infer(&obs).unwrap();
+        let f32_chunks = backend().act_batch(&obs).unwrap();
         // `backend()` reseeds and perturbs identically, so the two backends hold the same weights.
         let bf16 = Arc::try_unwrap(backend()).ok().unwrap().with_compute(Kind::BFloat16);
-        let bf16_chunks = bf16.infer(&obs).unwrap();
+        let bf16_chunks = bf16.act_batch(&obs).unwrap();
         let mut worst: f32 = 0.0;
         for (i, (a, b)) in f32_chunks.iter().zip(&bf16_chunks).enumerate() {
             assert!(b.data.iter().all(|v| v.is_finite()), "observation {i}: bf16 chunk is not finite");

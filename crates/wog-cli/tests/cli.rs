@@ -286,3 +286,57 @@ fn train_eval_only_scores_a_checkpoint_on_held_out_data_and_writes_nothing() {
     assert_ne!(m["flow_from_z"], m["flow_with_future"], "{m}");
     assert!(!out.exists(), "--eval-only created {}", out.display());
 }
+
+/// Issue 15: `wog act` answers through the library's `TrainedPolicy`, and that is the computation `wog act` ran
+/// before it existed (the model's seeded sampler, then the checkpoint's un-normalisation): equal to the last bit.
+#[test]
+fn wog_act_is_the_library_trained_policy_and_the_seeded_sampler() {
+    let src = checkpoint().join("checkpoints");
+    let step = std::fs::read_to_string(src.join("latest")).expect("latest").trim().to_string();
+    let ck = tmp("trained").join("ck");
+    copy_dir(&src.join(&step), &ck);
+    let norm = serde_json::json!({
+        "dataset": "test_ds", "action_key": "action", "mode": "mean_std",
+        "stats": { "min": [0.0, 0.0], "max": [1.0, 1.0], "mean": [0.5, -0.25], "std": [2.0, 0.5], "count": [9, 9] }
+    });
+    std::fs::write(ck.join("norm_stats.json"), norm.to_string()).unwrap();
+    let png = ck.parent().unwrap().join("x.png");
+    write_png(&png, 32, 32);
+    let out = ok(
+        wog(&[
+            "act",
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--image",
+            png.to_str().unwrap(),
+            "--prompt",
+            "push",
+            "--seed",
+            "3",
+        ]),
+        "wog act",
+    );
+    let printed: Vec<f32> = serde_json::from_str::<serde_json::Value>(out.trim()).unwrap()["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect::<Vec<_>>())
+        .collect();
+
+    let img = wog_serve::ImageU8::load(&png).unwrap();
+    let obs = wog_serve::Observation { noise_seed: Some(3), ..wog_serve::Observation::new(img.clone(), "push") };
+    let policy = wog_policy::TrainedPolicy::load(&ck, "cpu", "f32").unwrap();
+    let library = policy.act(&obs).unwrap().data;
+    assert_eq!(printed, library, "wog act and TrainedPolicy::act differ");
+
+    // The path spelled out: load, sample with the seed, un-normalise with norm_stats.json.
+    let (model, opened) = wog_policy::trained::load_model(&ck, wog_nn::Device::Cpu).unwrap();
+    let images = wog_nn::Tensor::from_slice(&img.data).view([1, 32, 32, 3]);
+    let raw = model.act_batch_seeded(&images, None, &["push".to_string()], &[3]).unwrap();
+    let mut by_hand = Vec::<f32>::try_from(raw.flatten(0, -1)).unwrap();
+    wog_policy::ActionNorm::from_checkpoint(&opened).unwrap().unwrap().unnormalise(&mut by_hand).unwrap();
+    assert_eq!(library, by_hand, "TrainedPolicy::act is not the seeded sampler + un-normalisation");
+    // Not vacuous: another seed gives another chunk.
+    let other = policy.act(&wog_serve::Observation { noise_seed: Some(4), ..obs }).unwrap().data;
+    assert_ne!(other, library);
+}

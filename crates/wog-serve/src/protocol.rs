@@ -77,6 +77,13 @@ pub struct Observation {
     pub noise_seed: Option<u64>,
 }
 
+impl Observation {
+    /// An observation of one camera image and an instruction (no wrist image, no state, the server's seed).
+    pub fn new(image: ImageU8, prompt: impl Into<String>) -> Self {
+        Self { image, wrist_image: None, state: None, prompt: prompt.into(), noise_seed: None }
+    }
+}
+
 /// An un-normalised action chunk, row-major `[horizon, action_dim]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ActionChunk {

@@ -5,7 +5,8 @@ use crate::{Result, TrainError};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::sync::Arc;
-use wog_data::{FeatureStats, Loader, LoaderConfig, Mixture, MixtureConfig, NormMode, SampleSpec};
+use wog_data::{Loader, LoaderConfig, Mixture, MixtureConfig, SampleSpec};
+pub use wog_policy::{ActionNorm, StateNorm};
 
 /// `[data] kind = "lerobot"`: one dataset (`dataset`) or a mixture file (`mixture`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -36,50 +37,6 @@ pub struct LerobotConfig {
     /// per-query condition cosine every `run.eval_every` steps); 0 trains on every episode.
     #[serde(default)]
     pub held_out_every: usize,
-}
-
-/// The normalisation a checkpoint carries, so inference can un-normalise (`norm_stats.json`).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct ActionNorm {
-    pub dataset: String,
-    pub action_key: String,
-    pub mode: NormMode,
-    pub stats: FeatureStats,
-    /// The state input's feature and statistics, for a policy trained with `data.sample.state_key`
-    /// (absent in RGB-only checkpoints, which read as before).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub state: Option<StateNorm>,
-}
-
-/// How a checkpoint's state input was normalised (same mode as its actions).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct StateNorm {
-    pub key: String,
-    pub stats: FeatureStats,
-}
-
-impl ActionNorm {
-    /// The checkpoint's `norm_stats.json` (None when it has none: its chunks stay normalised).
-    pub fn from_checkpoint(ck: &crate::checkpoint::Checkpoint) -> Result<Option<Self>> {
-        let Some(text) = ck.read_text("norm_stats.json")? else { return Ok(None) };
-        serde_json::from_str(&text).map(Some).map_err(|e| {
-            TrainError::Checkpoint(format!(
-                "{}: not a valid norm_stats.json ({e})",
-                ck.dir.join("norm_stats.json").display()
-            ))
-        })
-    }
-
-    /// Un-normalises rows of actions in place.
-    pub fn unnormalise(&self, x: &mut [f32]) -> Result<()> {
-        wog_data::norm::unnormalise(&self.stats, self.mode, None, x).map_err(|e| TrainError::Data(e.to_string()))
-    }
-
-    /// Normalises rows of raw state inputs in place, as training did.
-    pub fn normalise_state(&self, x: &mut [f32]) -> Result<()> {
-        let s = self.state.as_ref().ok_or_else(|| TrainError::Data("this checkpoint has no state input".into()))?;
-        wog_data::norm::normalise(&s.stats, self.mode, None, x).map_err(|e| TrainError::Data(e.to_string()))
-    }
 }
 
 pub struct LerobotSource {

@@ -1,6 +1,5 @@
 //! The WoG trainer: one loop for stage I, stage II, fine-tuning and every ablation.
 
-pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod dist;
@@ -12,7 +11,7 @@ pub mod synthetic;
 pub mod trainer;
 
 pub use config::TrainConfig;
-pub use trainer::{load_policy, RunSummary, Trainer};
+pub use trainer::{RunSummary, Trainer};
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -30,6 +29,8 @@ pub enum TrainError {
     Io(String),
     #[error(transparent)]
     Policy(#[from] wog_model::PolicyError),
+    #[error(transparent)]
+    Trained(#[from] wog_policy::PolicyError),
     #[error(transparent)]
     Nn(#[from] wog_nn::NnError),
 }

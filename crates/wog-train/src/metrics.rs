@@ -41,7 +41,7 @@ impl Metrics {
             ProgressStyle::with_template(
                 "{prefix} [{elapsed_precise} ETA {eta_precise}] {bar:30} {pos}/{len} steps | {msg}",
             )
-                .expect("valid template"),
+            .expect("valid template"),
         );
         bar.set_position(start);
         Ok(Self { path, file, bar })

@@ -9,13 +9,13 @@
 //! Both read the current frame's features from the dataset's feature cache (`wog cache build`), exactly what
 //! the VLM's frozen tower computes at inference.
 
-use crate::lerobot::ActionNorm;
 use crate::{Result, TrainError};
 use serde::Serialize;
 use std::path::Path;
 use wog_data::{FeatureCache, LeRobotDataset};
 use wog_model::Policy;
 use wog_nn::{Kind, Tensor};
+use wog_policy::ActionNorm;
 
 /// A slice of the environment-state vector to regress, e.g. Meta-World's hand xyz = [0, 3).
 #[derive(Debug, Clone)]

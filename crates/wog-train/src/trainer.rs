@@ -1,17 +1,18 @@
 //! The one training loop. Stages, ablations and fine-tuning differ only in their config
 //! (objective, data, init), never in code.
 
-use crate::checkpoint::{self, Checkpoint, CheckpointData, RunState};
 use crate::config::TrainConfig;
 use crate::data::{check_fits, open_source, BatchSource};
 use crate::dist::{micro_seed, DataParallel, Optimizer};
 use crate::metrics::Metrics;
 use crate::{Result, TrainError};
 use serde_json::json;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 use wog_model::{Policy, PolicyConfig};
 use wog_nn::{Kind, Tensor};
+use wog_policy::checkpoint::{self, Checkpoint, CheckpointData, RunState};
+use wog_policy::load_weights;
 
 /// What a finished (or deliberately stopped) run reports.
 #[derive(Debug, Clone)]
@@ -38,20 +39,6 @@ pub struct Trainer {
 
 fn step_seed(seed: u64, step: u64) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step.wrapping_mul(0xBF58_476D_1CE4_E5B9) ^ 0x94D0_49BB_1331_11EB
-}
-
-/// Loads `model.safetensors` of a checkpoint into the policy: every tensor whose name and shape match.
-/// The VLM, future encoder and head must all be present; the predictor is taken when it fits.
-pub fn load_weights(policy: &Policy, ckpt: &Checkpoint, strict: bool) -> Result<usize> {
-    let file = ckpt.model()?;
-    let names: std::collections::HashSet<String> = file.names().into_iter().collect();
-    let vars = policy.vs.variables();
-    let report = wog_nn::io::load_mapped(&policy.vs, std::slice::from_ref(&file), |n| {
-        let fits = names.contains(n) && file.shape(n).as_deref() == Some(&vars[n].size()[..]);
-        let required = strict || !n.starts_with("predictor.");
-        (fits || required).then(|| n.to_string())
-    })?;
-    Ok(report.loaded)
 }
 
 /// The compute dtype of `run.dtype`: f32, or bf16 by autocast (f32 master weights either way).
@@ -409,40 +396,6 @@ impl Trainer {
                 optimizer_step: self.optim.step_count(),
             },
         };
-        checkpoint::save(&self.ckpt_root(), &data, self.cfg.run.keep_last)
+        Ok(checkpoint::save(&self.ckpt_root(), &data, self.cfg.run.keep_last)?)
     }
-}
-
-/// Loads a trained policy from a checkpoint (a step folder or a run folder) for inference.
-pub fn load_policy(path: &Path, device: wog_nn::Device) -> Result<(Policy, Checkpoint)> {
-    let ck = Checkpoint::open(path)?;
-    let text = ck
-        .read_text("policy.toml")?
-        .ok_or_else(|| TrainError::Checkpoint(format!("{}: policy.toml is missing", ck.dir.display())))?;
-    let cfg = PolicyConfig::from_toml(&text, &ck.dir.join("policy.toml").display().to_string())?;
-    let policy = Policy::new(&cfg, device, ck.state.seed)?;
-    load_weights(&policy, &ck, true)?;
-    apply_ema(&policy, &ck)?;
-    Ok((policy, ck))
-}
-
-/// A checkpoint trained with `[ema]` acts with the EMA weights (stored as `ema.<name>` in its optimizer file);
-/// returns how many tensors were replaced (0 without an EMA).
-pub fn apply_ema(policy: &Policy, ck: &Checkpoint) -> Result<usize> {
-    if !ck.dir.join("optimizer.safetensors").exists() {
-        return Ok(0);
-    }
-    let opt = ck.optimizer()?;
-    let vars = policy.vs.variables();
-    let _g = wog_nn::no_grad_guard();
-    let mut n = 0;
-    for name in opt.names() {
-        let Some(target) = name.strip_prefix("ema.") else { continue };
-        if let Some(v) = vars.get(target) {
-            let t = opt.get(&name)?;
-            v.shallow_clone().copy_(&t.to_device(v.device()).to_kind(v.kind()));
-            n += 1;
-        }
-    }
-    Ok(n)
 }

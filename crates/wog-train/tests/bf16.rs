@@ -28,7 +28,7 @@ fn bf16_training_computes_in_bf16_keeps_f32_master_weights_and_the_loss_falls() 
     for (n, t) in b.policy.vs.variables() {
         assert_eq!(t.kind(), Kind::Float, "{n}");
     }
-    let ck = wog_train::checkpoint::Checkpoint::open(&rb.checkpoint).unwrap();
+    let ck = wog_policy::checkpoint::Checkpoint::open(&rb.checkpoint).unwrap();
     for f in [ck.model().unwrap(), ck.optimizer().unwrap()] {
         for n in f.names() {
             assert_eq!(f.get(&n).unwrap().kind(), Kind::Float, "checkpoint tensor {n}");

@@ -60,7 +60,7 @@ fn rank_entry() {
 
 /// The weights (or optimizer state) of a run's latest checkpoint, by name.
 fn tensors(run: &Path, file: &str) -> HashMap<String, Vec<f32>> {
-    let ck = wog_train::checkpoint::Checkpoint::open(run).unwrap();
+    let ck = wog_policy::checkpoint::Checkpoint::open(run).unwrap();
     let f = wog_nn::io::SafetensorsFile::open(ck.dir.join(file)).unwrap();
     f.names()
         .into_iter()
@@ -90,7 +90,7 @@ fn losses(run: &Path) -> Vec<f64> {
 }
 
 fn state_step(run: &Path) -> (u64, u64) {
-    let ck = wog_train::checkpoint::Checkpoint::open(run).unwrap();
+    let ck = wog_policy::checkpoint::Checkpoint::open(run).unwrap();
     (ck.state.step, ck.state.data_position)
 }
 

@@ -30,16 +30,16 @@ fn killed_and_resumed_reproduces_the_uninterrupted_run() {
     assert_eq!(steps, (1..=40).collect::<Vec<_>>());
 
     // A checkpoint cut short is refused with a clear error; the previous one still loads.
-    let ckpts = wog_train::checkpoint::list(&part.join("checkpoints"));
+    let ckpts = wog_policy::checkpoint::list(&part.join("checkpoints"));
     let last = ckpts.last().unwrap();
     let model = last.join("model.safetensors");
     let bytes = std::fs::read(&model).unwrap();
     for cut in [0, 7, bytes.len() / 2, bytes.len() - 1] {
         std::fs::write(&model, &bytes[..cut]).unwrap();
-        let e = wog_train::checkpoint::Checkpoint::open(last).unwrap_err().to_string();
+        let e = wog_policy::checkpoint::Checkpoint::open(last).unwrap_err().to_string();
         assert!(e.contains("model.safetensors") && e.contains("truncated"), "{e}");
     }
     let prev = &ckpts[ckpts.len() - 2];
-    assert!(wog_train::load_policy(prev, wog_nn::Device::Cpu).is_ok());
+    assert!(wog_policy::trained::load_model(prev, wog_nn::Device::Cpu).is_ok());
     let _ = std::fs::remove_dir_all(&dir);
 }

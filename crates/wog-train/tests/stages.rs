@@ -49,7 +49,7 @@ fn stage1_then_stage2_train_and_the_policy_acts_from_the_current_frame() {
     assert!(c1 < c0 * 0.9, "stage-II cosine loss did not fall: {c0:.4} -> {c1:.4}");
 
     // The trained policy acts from one uint8 frame and an instruction.
-    let (policy, _) = wog_train::load_policy(&r2.checkpoint, wog_nn::Device::Cpu).unwrap();
+    let (policy, _) = wog_policy::trained::load_model(&r2.checkpoint, wog_nn::Device::Cpu).unwrap();
     let img = Tensor::zeros([32, 32, 3], (wog_nn::Kind::Uint8, wog_nn::Device::Cpu));
     let a = policy.act(&img, "follow the dot").unwrap();
     assert_eq!(a.size(), vec![16, 2]);

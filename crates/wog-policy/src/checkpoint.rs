@@ -2,7 +2,7 @@
 //! run state (step, data position, seed) in one folder `checkpoints/step-NNNNNNNN/`, written to a temp
 //! folder, fsynced and renamed, with a manifest of sizes and hashes so a file cut at any byte is refused.
 
-use crate::{Result, TrainError};
+use crate::{PolicyError, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -50,8 +50,8 @@ struct Manifest {
     state: RunState,
 }
 
-fn err(path: &Path, msg: impl std::fmt::Display) -> TrainError {
-    TrainError::Checkpoint(format!("{}: {msg}", path.display()))
+fn err(path: &Path, msg: impl std::fmt::Display) -> PolicyError {
+    PolicyError::Checkpoint(format!("{}: {msg}", path.display()))
 }
 
 /// Writes a checkpoint under `root` (`<out_dir>/checkpoints`), updates `latest`, keeps the newest `keep_last`.

@@ -1,0 +1,230 @@
+//! [`TrainedPolicy`]: a checkpoint loaded for acting — the model (with its EMA weights when it was trained with
+//! one), its normalisation, and the inference dtype — answering observations with chunks in the robot's units.
+
+use crate::{ActionNorm, Checkpoint, PolicyError, Result};
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Mutex, MutexGuard};
+use wog_model::{Policy, PolicyConfig};
+use wog_nn::{Kind, Tensor};
+use wog_serve::{ActionChunk, Observation, PolicyBackend, ServeConfig, ServerMetadata};
+
+/// Loads `model.safetensors` of a checkpoint into the policy: every tensor whose name and shape match.
+/// The VLM, future encoder and head must all be present; the predictor is taken when it fits (`strict`: always).
+pub fn load_weights(policy: &Policy, ckpt: &Checkpoint, strict: bool) -> Result<usize> {
+    let file = ckpt.model()?;
+    let names: std::collections::HashSet<String> = file.names().into_iter().collect();
+    let vars = policy.vs.variables();
+    let report = wog_nn::io::load_mapped(&policy.vs, std::slice::from_ref(&file), |n| {
+        let fits = names.contains(n) && file.shape(n).as_deref() == Some(&vars[n].size()[..]);
+        let required = strict || !n.starts_with("predictor.");
+        (fits || required).then(|| n.to_string())
+    })?;
+    Ok(report.loaded)
+}
+
+/// A checkpoint trained with `[ema]` acts with the EMA weights (stored as `ema.<name>` in its optimizer file);
+/// returns how many tensors were replaced (0 without an EMA, or without an optimizer file).
+pub fn apply_ema(policy: &Policy, ck: &Checkpoint) -> Result<usize> {
+    if !ck.dir.join("optimizer.safetensors").exists() {
+        return Ok(0);
+    }
+    let opt = ck.optimizer()?;
+    let vars = policy.vs.variables();
+    let _g = wog_nn::no_grad_guard();
+    let mut n = 0;
+    for name in opt.names() {
+        let Some(target) = name.strip_prefix("ema.") else { continue };
+        if let Some(v) = vars.get(target) {
+            let t = opt.get(&name)?;
+            v.shallow_clone().copy_(&t.to_device(v.device()).to_kind(v.kind()));
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
+/// The model of a checkpoint folder (a `step-N` folder, its `checkpoints/` parent or a run's out_dir), with its
+/// weights and EMA applied, and the opened checkpoint.
+pub fn load_model(path: &Path, device: wog_nn::Device) -> Result<(Policy, Checkpoint)> {
+    let ck = Checkpoint::open(path)?;
+    let text = ck
+        .read_text("policy.toml")?
+        .ok_or_else(|| PolicyError::Checkpoint(format!("{}: policy.toml is missing", ck.dir.display())))?;
+    let cfg = PolicyConfig::from_toml(&text, &ck.dir.join("policy.toml").display().to_string())?;
+    let policy = Policy::new(&cfg, device, ck.state.seed)?;
+    load_weights(&policy, &ck, true)?;
+    apply_ema(&policy, &ck)?;
+    Ok((policy, ck))
+}
+
+/// The seed an observation without `noise_seed` gets: the server's default for the first request of its first
+/// connection, so `wog act` answers exactly what a fresh `wog serve` answers its first request.
+pub fn default_seed() -> u64 {
+    wog_serve::request_seed(ServeConfig::default().noise_seed, 0, 0)
+}
+
+/// A trained policy: observations in, `[horizon, action_dim]` chunks in the robot's units out.
+///
+/// Row i of a batch depends only on observation i and its `noise_seed` (see [`Policy::act_batch_seeded`]), so
+/// batching requests never changes an answer. Without a `norm_stats.json` in the checkpoint chunks stay in the
+/// normalised space ([`TrainedPolicy::normalised`]).
+pub struct TrainedPolicy {
+    /// libtorch modules are not `Sync`; callers act from one thread at a time, the lock only makes it sound.
+    policy: Mutex<Policy>,
+    norm: Option<ActionNorm>,
+    meta: ServerMetadata,
+    /// Compute dtype: f32, or bf16 by libtorch's autocast from the f32 weights (as `run.dtype` trains).
+    compute: Kind,
+    /// Forward passes run and observations answered.
+    calls: AtomicUsize,
+    rows: AtomicUsize,
+}
+
+impl TrainedPolicy {
+    /// Loads a checkpoint (a `step-N` folder, its `checkpoints/` parent or a run's out_dir) on `device`
+    /// (`cpu`, `cuda`, `cuda:N`, `mps`) to act in `dtype` (`f32` or `bf16`).
+    pub fn load(path: &Path, device: &str, dtype: &str) -> Result<Self> {
+        let compute = wog_nn::autocast::compute_kind(dtype).ok_or_else(|| PolicyError::Dtype(dtype.into()))?;
+        let device = wog_nn::parse_device(device)?;
+        let (policy, ck) = load_model(path, device)?;
+        let norm = ActionNorm::from_checkpoint(&ck)?;
+        Ok(Self::from_policy(policy, norm).with_compute(compute))
+    }
+
+    /// Wraps a policy already in memory (`norm`: how to un-normalise its chunks; `None` leaves them normalised).
+    pub fn from_policy(policy: Policy, norm: Option<ActionNorm>) -> Self {
+        let s = policy.cfg.vlm.image_size as usize;
+        let meta = ServerMetadata {
+            model: policy.cfg.name.clone(),
+            action_dim: policy.cfg.head.action_dim as usize,
+            action_horizon: policy.cfg.head.horizon as usize,
+            norm_key: norm.as_ref().map(|n| n.dataset.clone()),
+            image_size: Some((s, s)),
+            state_dim: policy.cfg.head.state_dim.map(|d| d as usize),
+            extras: vec![],
+        };
+        Self { policy: Mutex::new(policy), norm, meta, compute: Kind::Float, calls: 0.into(), rows: 0.into() }
+    }
+
+    /// Acts in `kind` (f32, or bf16 by autocast).
+    pub fn with_compute(self, kind: Kind) -> Self {
+        Self { compute: kind, ..self }
+    }
+
+    /// What a server announces to its clients: model name, action shape, image size, state size.
+    pub fn metadata(&self) -> &ServerMetadata {
+        &self.meta
+    }
+
+    pub fn norm(&self) -> Option<&ActionNorm> {
+        self.norm.as_ref()
+    }
+
+    /// Whether the chunks are still in the normalised space (the checkpoint has no `norm_stats.json`).
+    pub fn normalised(&self) -> bool {
+        self.norm.is_none()
+    }
+
+    /// The model's square input size in pixels.
+    pub fn image_size(&self) -> usize {
+        self.meta.image_size.map(|s| s.0).unwrap_or(0)
+    }
+
+    /// The model itself (for probes that need its parts: z, the head's conditions).
+    pub fn model(&self) -> MutexGuard<'_, Policy> {
+        self.policy.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// (forward passes, observations answered) so far: rows / calls is the mean fused batch size.
+    pub fn stats(&self) -> (usize, usize) {
+        (self.calls.load(Ordering::Relaxed), self.rows.load(Ordering::Relaxed))
+    }
+
+    /// One chunk for one observation (its noise from `noise_seed`, else [`default_seed`]).
+    pub fn act(&self, obs: &Observation) -> Result<ActionChunk> {
+        Ok(self.act_batch(std::slice::from_ref(obs))?.remove(0))
+    }
+
+    /// One forward pass for several observations: one chunk each, in order.
+    pub fn act_batch(&self, obs: &[Observation]) -> Result<Vec<ActionChunk>> {
+        let s = self.image_size();
+        let bad = |index: usize, msg: String| PolicyError::Observation { index, msg };
+        let mut pixels = Vec::with_capacity(obs.len() * s * s * 3);
+        for (i, o) in obs.iter().enumerate() {
+            if o.image.height != s || o.image.width != s {
+                return Err(bad(
+                    i,
+                    format!("image is {}x{}, the model expects {s}x{s}", o.image.height, o.image.width),
+                ));
+            }
+            pixels.extend_from_slice(&o.image.data);
+        }
+        let prompts: Vec<String> = obs.iter().map(|o| o.prompt.clone()).collect();
+        let seeds: Vec<u64> = obs.iter().map(|o| o.noise_seed.unwrap_or_else(default_seed)).collect();
+        let (h, d) = (self.meta.action_horizon, self.meta.action_dim);
+        let images = Tensor::from_slice(&pixels).view([obs.len() as i64, s as i64, s as i64, 3]);
+        let state = match self.meta.state_dim {
+            None => None,
+            Some(sd) => {
+                let mut v = Vec::with_capacity(obs.len() * sd);
+                for (i, o) in obs.iter().enumerate() {
+                    match &o.state {
+                        Some(st) if st.len() == sd => v.extend_from_slice(st),
+                        Some(st) => {
+                            return Err(bad(
+                                i,
+                                format!("observation/state has {} values, the model takes {sd}", st.len()),
+                            ))
+                        }
+                        None => return Err(bad(i, format!("this model needs observation/state ({sd} values)"))),
+                    }
+                }
+                let norm = self
+                    .norm
+                    .as_ref()
+                    .ok_or_else(|| PolicyError::Norm("a state-input checkpoint needs its norm_stats.json".into()))?;
+                norm.normalise_state(&mut v)?;
+                Some(Tensor::from_slice(&v).view([obs.len() as i64, sd as i64]))
+            }
+        };
+        let out = {
+            let policy = self.model();
+            // Autocast is thread-local: it is switched on here, in the thread that runs the forward pass.
+            wog_nn::autocast::with_autocast(policy.device(), self.compute, || {
+                policy.act_batch_seeded(&images, state.as_ref(), &prompts, &seeds)
+            })??
+        };
+        self.calls.fetch_add(1, Ordering::Relaxed);
+        self.rows.fetch_add(obs.len(), Ordering::Relaxed);
+        let flat = Vec::<f32>::try_from(&out.to_kind(Kind::Float).to_device(wog_nn::Device::Cpu).flatten(0, -1))
+            .map_err(wog_nn::NnError::from)?;
+        if flat.len() != obs.len() * h * d {
+            return Err(PolicyError::Norm(format!(
+                "the policy returned {} values, expected {}x{h}x{d}",
+                flat.len(),
+                obs.len()
+            )));
+        }
+        flat.chunks(h * d)
+            .map(|c| {
+                let mut c = c.to_vec();
+                if let Some(n) = &self.norm {
+                    n.unnormalise(&mut c)?;
+                }
+                ActionChunk::new(h, d, c).map_err(PolicyError::Norm)
+            })
+            .collect()
+    }
+}
+
+impl PolicyBackend for TrainedPolicy {
+    fn metadata(&self) -> ServerMetadata {
+        self.meta.clone()
+    }
+
+    /// All observations stacked into one [b, H, W, 3] uint8 tensor, one forward pass.
+    fn infer_batch(&self, obs: &[Observation]) -> std::result::Result<Vec<ActionChunk>, String> {
+        self.act_batch(obs).map_err(|e| e.to_string())
+    }
+}
