@@ -280,7 +280,7 @@ impl Loader {
         let mut sources = Vec::new();
         for (i, d) in mix.config.datasets.iter().enumerate() {
             let root = mix.resolve(i, data_root);
-            let ds = Arc::new(LeRobotDataset::open(&root)?);
+            let mut ds = LeRobotDataset::open(&root)?;
             let mut spec = mix.config.sample.clone().unwrap_or_else(|| spec.clone());
             if let Some(k) = &d.image_key {
                 spec.image_key = k.clone();
@@ -288,6 +288,14 @@ impl Loader {
             if let Some(k) = &d.action_key {
                 spec.action_key = k.clone();
             }
+            // Normalise with exact statistics of this dataset's frames, not meta/stats.json's averaged
+            // per-episode quantiles (see `recompute_stats`); a mixture entry's own `stats` file still wins.
+            let mut exact: Vec<&str> = spec.state_key.iter().map(String::as_str).collect();
+            if d.has_actions && d.stats.is_none() && ds.column(&spec.action_key).is_some() {
+                exact.push(&spec.action_key);
+            }
+            ds.recompute_stats(&exact)?;
+            let ds = Arc::new(ds);
             let stats = if d.has_actions {
                 let (st, origin) = match &d.stats {
                     Some(p) => (NormStats::load(p)?, p.clone()),

@@ -176,9 +176,33 @@ impl LeRobotDataset {
     pub fn tasks(&self) -> &[String] {
         &self.tasks
     }
-    /// `meta/stats.json`, if present.
+    /// `meta/stats.json`, if present (with the features [`LeRobotDataset::recompute_stats`] replaced).
     pub fn stats(&self) -> Option<&NormStats> {
         self.stats.as_ref()
+    }
+
+    /// Replaces the statistics of the numeric features `keys` by exact ones over every frame of this dataset
+    /// (Welford mean/std, min/max, quantiles from `StreamingStats`' histogram: the same as `wog dataset stats`).
+    ///
+    /// Why: LeRobot's `meta/stats.json` quantiles are count-weighted *averages of per-episode quantiles*
+    /// (`aggregate_stats`), not quantiles of the data. For a feature whose episodes differ (a gripper that is
+    /// open in some episodes' first percent and closed in others', positions that vary between layouts) the
+    /// average lands far inside the data: on the Meta-World demos the gripper's q01 / q99 were 0.43 / 0.56 for
+    /// values in {-1, 1}, so `bounds_q99` normalisation clipped every gripper command (issue 12). Trainers
+    /// normalise with these instead, as openpi computes its own norm stats.
+    pub fn recompute_stats(&mut self, keys: &[&str]) -> Result<()> {
+        let mut stats = self.stats.clone().unwrap_or_default();
+        for &k in keys {
+            let col = self.columns.get(k).ok_or_else(|| {
+                file_err(self.root.join("meta/info.json"), format!("no numeric feature '{k}' to compute statistics of"))
+            })?;
+            let mut st = crate::norm::StreamingStats::new(col.dim);
+            st.push(&col.data);
+            st.push_quantile(&col.data);
+            stats.features.insert(k.to_string(), st.finish());
+        }
+        self.stats = Some(stats);
+        Ok(())
     }
     /// A numeric feature for all frames.
     pub fn column(&self, key: &str) -> Option<&Column> {

@@ -133,9 +133,14 @@ fn stats_not_matching_the_action_dim() {
     let e = st.check("action", 3, &sp).unwrap_err().to_string();
     one_line(&e);
     assert!(e.contains("stats.json") && e.contains("2 dims") && e.contains("has 3"), "{e}");
-    // The loader refuses the mixture for the same reason.
-    let mix: wog_data::MixtureConfig =
-        toml::from_str(&format!("[[datasets]]\nname = \"x\"\npath = \"{}\"\n", root.display())).unwrap();
+    // The loader refuses a mixture entry whose own `stats` file is that (it normalises with the entry's file;
+    // meta/stats.json's action entry is recomputed from the frames instead, see `recompute_stats`).
+    let mix: wog_data::MixtureConfig = toml::from_str(&format!(
+        "[[datasets]]\nname = \"x\"\npath = \"{}\"\nstats = \"{}\"\n",
+        root.display(),
+        sp.display()
+    ))
+    .unwrap();
     let mix = wog_data::Mixture::new(mix, None).unwrap();
     let e = wog_data::Loader::from_mixture(&mix, Path::new("/"), &Default::default(), Default::default())
         .err()

@@ -107,3 +107,51 @@ fn seeking_without_a_frame_cache_gives_the_same_samples() {
         assert!(a.image.mean_abs_diff(&picture(e, t)) < 3.0, "episode {e} t {t}: decoded picture");
     }
 }
+
+/// Issue 12: LeRobot's meta/stats.json quantiles are averages of per-episode quantiles. A gripper that is
+/// closed (+1) through every even episode and opens (-1) for the first half of every odd one has per-episode
+/// q01 of +1 and -1, averaged to 0: normalising to [q01, q99] and clipping then maps every "open" command to
+/// the bottom of the range, which un-normalises to 0, not -1. The loader normalises with exact statistics of
+/// the frames, so every action comes back as itself.
+#[test]
+fn loader_normalises_with_exact_quantiles_not_averaged_per_episode_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    let mut w = wog_data::LeRobotWriter::create(&root, features(), 10, wog_data::lerobot::ImageStorage::Png).unwrap();
+    let lens = [40usize, 40, 40, 40];
+    for (e, &len) in lens.iter().enumerate() {
+        for i in 0..len {
+            let g = if e % 2 == 1 && i < len / 2 { -1.0 } else { 1.0 };
+            w.add_frame(&[("action", &[0.1 * i as f32, e as f32, g])], &[("observation.image", &picture(e, i))])
+                .unwrap();
+        }
+        w.save_episode("task a").unwrap();
+    }
+    w.finalize().unwrap();
+    // What LeRobot's aggregate_stats writes for the gripper: q01 = mean(+1, -1, +1, -1) = 0, q99 = 1.
+    let sp = root.join("meta/stats.json");
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&sp).unwrap()).unwrap();
+    v["action"]["q01"][2] = serde_json::json!(0.0);
+    v["action"]["q99"][2] = serde_json::json!(1.0);
+    std::fs::write(&sp, v.to_string()).unwrap();
+    let averaged = LeRobotDataset::open(&root).unwrap().stats().unwrap().get("action").unwrap().clone();
+    let mut a = vec![0.0, 1.0, -1.0];
+    normalise(&averaged, NormMode::BoundsQ99, None, &mut a).unwrap();
+    unnormalise(&averaged, NormMode::BoundsQ99, None, &mut a).unwrap();
+    assert_eq!(a[2], 0.0, "with the averaged quantiles an open command comes back as 0");
+
+    let spec = SampleSpec { norm: NormMode::BoundsQ99, decode_future: false, ..SampleSpec::default() };
+    let mix: wog_data::MixtureConfig =
+        toml::from_str(&format!("[[datasets]]\nname = \"d\"\npath = \"{}\"\n", root.display())).unwrap();
+    let mix = wog_data::Mixture::new(mix, None).unwrap();
+    let loader = wog_data::Loader::from_mixture(&mix, std::path::Path::new("/"), &spec, Default::default()).unwrap();
+    let src = &loader.sources()[0];
+    let stats = src.stats.as_ref().unwrap();
+    // Exact to the histogram's resolution (8192 bins over [min, max]).
+    assert!((stats.q01[2] + 1.0).abs() < 1e-3 && (stats.q99[2] - 1.0).abs() < 1e-3, "{stats:?}");
+    // An open command of episode 1 survives normalisation and un-normalisation with the loader's statistics.
+    let s = build_sample(&src.dataset, "d", 1, 0, &spec, Some(stats), &ActionTransform::Identity, true).unwrap();
+    let mut chunk = s.actions.clone();
+    unnormalise(stats, NormMode::BoundsQ99, None, &mut chunk).unwrap();
+    assert!((chunk[2] + 1.0).abs() < 1e-3, "open command came back as {}", chunk[2]);
+}
