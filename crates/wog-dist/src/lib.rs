@@ -8,7 +8,6 @@
 //! - [`broadcast_parameters`]: rank 0's initial weights to every rank;
 //! - [`GradBucketer`]: gradients flattened into buckets, averaged across ranks, copied back;
 //! - [`shard_indices`] / [`ShardExt::shard`]: each rank's disjoint share of the sample stream;
-//! - [`Zero1`] / [`ShardedAdamW`]: ZeRO stage 1, each rank keeps the optimizer state of one slice only;
 //! - [`launch_local`]: starts N ranks on this machine and supervises them.
 //!
 //! # The environment
@@ -57,13 +56,11 @@ mod ffi;
 mod group;
 mod launch;
 mod shard;
-mod zero;
 
 pub use dp::{broadcast_parameters, GradBucketer};
 pub use group::{nccl_available, Backend, DistConfig, ProcessGroup, Reduce};
 pub use launch::{launch_local, launch_local_with, LaunchOptions};
 pub use shard::{global_index, shard_indices, shard_len, ShardExt, Sharded};
-pub use zero::{AdamWConfig, ShardedAdamW, Zero1};
 
 /// Errors of wog-dist: the environment, c10d, the launcher.
 #[derive(Debug, thiserror::Error)]

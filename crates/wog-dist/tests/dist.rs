@@ -5,8 +5,8 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use wog_dist::{
-    broadcast_parameters, launch_local_with, shard_indices, AdamWConfig, DistError, GradBucketer, LaunchOptions,
-    ProcessGroup, Reduce, ShardedAdamW,
+    broadcast_parameters, launch_local_with, shard_indices, DistError, GradBucketer, LaunchOptions, ProcessGroup,
+    Reduce,
 };
 use wog_nn::layers::{Activation, LayerNorm, Mlp};
 use wog_nn::{Device, Kind, Tensor, VarStore};
@@ -46,7 +46,6 @@ const OUT_DIM: i64 = 3;
 const B: i64 = 4;
 const K: i64 = 4;
 const LR_SGD: f64 = 0.1;
-const LR_ADAM: f64 = 0.01;
 
 struct Model {
     vs: VarStore,
@@ -85,36 +84,6 @@ fn data() -> (Tensor, Tensor) {
     (x, y)
 }
 
-/// Reference AdamW (torch.optim.AdamW), one tensor at a time, weight decay on matrices only.
-struct RefAdamW {
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
-    t: i32,
-}
-
-impl RefAdamW {
-    fn step(&mut self, params: &[Tensor], lr: f64) {
-        let c = AdamWConfig::default();
-        self.t += 1;
-        let _g = wog_nn::no_grad_guard();
-        for (i, p) in params.iter().enumerate() {
-            let g = p.grad();
-            if self.m.len() <= i {
-                self.m.push(g.zeros_like());
-                self.v.push(g.zeros_like());
-            }
-            let wd = if p.dim() >= 2 { c.weight_decay } else { 0.0 };
-            let mut p = p.shallow_clone();
-            let _ = p.g_mul_scalar_(1.0 - lr * wd);
-            self.m[i] = &self.m[i] * c.beta1 + &g * (1.0 - c.beta1);
-            self.v[i] = &self.v[i] * c.beta2 + (&g * &g) * (1.0 - c.beta2);
-            let mhat = &self.m[i] / (1.0 - c.beta1.powi(self.t));
-            let vhat = &self.v[i] / (1.0 - c.beta2.powi(self.t));
-            let _ = p.g_sub_(&(mhat / (vhat.sqrt() + c.eps) * lr));
-        }
-    }
-}
-
 fn sgd(params: &[Tensor], lr: f64) {
     let _g = wog_nn::no_grad_guard();
     for p in params {
@@ -131,10 +100,10 @@ fn zero_grads(params: &[Tensor]) {
     }
 }
 
-/// One rank of `world` (or the single-process reference when `pg` is the one-rank group and `reference`):
-/// K SGD steps with bucketed gradient averaging, then K AdamW steps (ZeRO-1 sharded, or the reference
-/// per-tensor AdamW). Returns the final flat weights.
-fn train(pg: &ProcessGroup, reference: bool) -> Vec<f32> {
+/// One rank of `world` (or the single-process reference when `pg` is the one-rank group): K SGD steps with
+/// bucketed gradient averaging. Returns the final flat weights. (The trainer's ZeRO-1 AdamW, the project's one
+/// sharded optimizer, is tested through the trainer: wog-train's tests/dist.rs.)
+fn train(pg: &ProcessGroup) -> Vec<f32> {
     let (x, y) = data();
     // Every rank starts from different random weights: broadcast_parameters must make them rank 0's.
     let model = Model::new(7 + pg.rank() as u64);
@@ -152,22 +121,6 @@ fn train(pg: &ProcessGroup, reference: bool) -> Vec<f32> {
         model.loss(&x, &y, &batch(k)).backward();
         bucketer.all_reduce(pg).unwrap();
         sgd(&params, LR_SGD);
-    }
-    // Second pass over the same stream with AdamW.
-    let mut refopt = RefAdamW { m: vec![], v: vec![], t: 0 };
-    let mut zopt = ShardedAdamW::new(pg, &params, AdamWConfig::default(), |_, p| p.dim() >= 2).unwrap();
-    for k in 0..K as usize {
-        zero_grads(&params);
-        model.loss(&x, &y, &batch(k)).backward();
-        if reference {
-            refopt.step(&params, LR_ADAM);
-        } else {
-            zopt.step(pg, LR_ADAM, None).unwrap();
-        }
-    }
-    if !reference && pg.world_size() > 1 {
-        let total: usize = params.iter().map(|p| p.numel()).sum();
-        assert!(zopt.state_numel() <= 2 * total.div_ceil(pg.world_size()));
     }
     params.iter().flat_map(vals).collect()
 }
@@ -241,7 +194,7 @@ fn rank_entry() {
     match role.as_str() {
         "collectives" => role_collectives(&pg),
         "train" => {
-            let w = train(&pg, false);
+            let w = train(&pg);
             let out = PathBuf::from(std::env::var(OUT).unwrap());
             write_f32(&out.join(format!("rank{}.f32", pg.rank())), &w);
         }
@@ -268,7 +221,7 @@ fn two_ranks_batch_b_equal_one_rank_batch_2b() {
     let r1 = read_f32(&out.join("rank1.f32"));
     assert_eq!(r0, r1, "ranks ended with different weights");
     // The reference starts from rank 0's seed (7) and steps on the full batch of 2B.
-    let reference = train(&ProcessGroup::single(), true);
+    let reference = train(&ProcessGroup::single());
     assert_eq!(reference.len(), r0.len());
     let start = Model::new(7).params().iter().flat_map(vals).collect::<Vec<_>>();
     let moved = start.iter().zip(&reference).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
