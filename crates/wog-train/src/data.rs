@@ -34,12 +34,12 @@ pub struct HostBatch {
     pub action_mask: Vec<f32>,
     /// [b]
     pub has_actions: Vec<f32>,
-    /// [b, F, H, W, 3]: future frames, when the source provides them.
-    pub future_frames: Option<(usize, Vec<u8>)>,
-    /// (F, tokens, dim, [b, F, tokens, dim]): cached frozen features of the future frames, instead.
-    pub future_features: Option<(usize, usize, usize, Vec<f32>)>,
-    /// (tokens, dim, [b, tokens, dim]): cached frozen features of the current frame for the VLM's tower.
-    pub image_features: Option<(usize, usize, Vec<f32>)>,
+    /// Future frames, when the source provides them.
+    pub future_frames: Option<HostFrames>,
+    /// Cached frozen features of the future frames, instead.
+    pub future_features: Option<HostFeatures>,
+    /// Cached frozen features of the current frame for the VLM's tower (`frames` = 1).
+    pub image_features: Option<HostFeatures>,
     /// [b, state_dim]: the normalised state input (empty, state_dim 0, when the data names no `state_key`).
     pub state: Vec<f32>,
     pub state_dim: usize,
@@ -47,7 +47,57 @@ pub struct HostBatch {
     pub dataset: Vec<usize>,
 }
 
+/// Decoded frames of every sample: `data` is [b, frames, H, W, 3] uint8 (H, W: the batch's image size).
+#[derive(Debug, Clone)]
+pub struct HostFrames {
+    pub frames: usize,
+    pub data: Vec<u8>,
+}
+
+/// Frozen-encoder features of every sample: `data` is [b, frames, tokens, dim] f32.
+#[derive(Debug, Clone)]
+pub struct HostFeatures {
+    pub frames: usize,
+    pub tokens: usize,
+    pub dim: usize,
+    pub data: Vec<f32>,
+}
+
+impl HostFeatures {
+    fn rows(&self, start: usize, len: usize) -> Self {
+        let per = self.frames * self.tokens * self.dim;
+        Self { data: self.data[start * per..(start + len) * per].to_vec(), ..*self }
+    }
+}
+
 impl HostBatch {
+    /// Rows `[start, start + len)` of this batch (a data-parallel rank's share): every per-sample field sliced
+    /// alike, the shape fields copied (a per-sample field added to `HostBatch` must be sliced here too).
+    pub fn rows(&self, start: usize, len: usize) -> HostBatch {
+        let n = self.batch.max(1);
+        fn cut<T: Clone>(v: &[T], n: usize, start: usize, len: usize) -> Vec<T> {
+            let per = v.len() / n;
+            v[start * per..(start + len) * per].to_vec()
+        }
+        HostBatch {
+            batch: len,
+            images: cut(&self.images, n, start, len),
+            instructions: self.instructions[start..start + len].to_vec(),
+            actions: cut(&self.actions, n, start, len),
+            action_mask: cut(&self.action_mask, n, start, len),
+            has_actions: cut(&self.has_actions, n, start, len),
+            future_frames: self
+                .future_frames
+                .as_ref()
+                .map(|f| HostFrames { frames: f.frames, data: cut(&f.data, n, start, len) }),
+            future_features: self.future_features.as_ref().map(|f| f.rows(start, len)),
+            image_features: self.image_features.as_ref().map(|f| f.rows(start, len)),
+            state: cut(&self.state, n, start, len),
+            dataset: self.dataset[start..start + len].to_vec(),
+            ..self.clone()
+        }
+    }
+
     /// Moves the batch to `device` as the policy's input; images become [b, 3, H, W] in [0, 1].
     pub fn to_policy_batch(&self, device: Device) -> PolicyBatch {
         let (b, h, w) = (self.batch as i64, self.height as i64, self.width as i64);
@@ -57,19 +107,19 @@ impl HostBatch {
         };
         let images = img(&self.images, b);
         let future = match (&self.future_features, &self.future_frames) {
-            (Some((f, t, d, data)), _) => Some(FutureInput::Features(vec![Tensor::from_slice(data)
-                .view([b, *f as i64, *t as i64, *d as i64])
+            (Some(x), _) => Some(FutureInput::Features(vec![Tensor::from_slice(&x.data)
+                .view([b, x.frames as i64, x.tokens as i64, x.dim as i64])
                 .to_device(device)])),
-            (None, Some((f, data))) => {
-                let f = *f as i64;
-                Some(FutureInput::Frames(img(data, b * f).view([b, f, 3, h, w])))
+            (None, Some(x)) => {
+                let f = x.frames as i64;
+                Some(FutureInput::Frames(img(&x.data, b * f).view([b, f, 3, h, w])))
             }
             (None, None) => None,
         };
         let vision_features = self
             .image_features
             .as_ref()
-            .map(|(t, d, data)| Tensor::from_slice(data).view([b, *t as i64, *d as i64]).to_device(device));
+            .map(|x| Tensor::from_slice(&x.data).view([b, x.tokens as i64, x.dim as i64]).to_device(device));
         let state = (self.state_dim > 0)
             .then(|| Tensor::from_slice(&self.state).view([b, self.state_dim as i64]).to_device(device));
         PolicyBatch {

@@ -20,7 +20,6 @@
 //! `WOG_DIST_TIMEOUT_S` (default 300 s; a closed connection fails at once), never hang.
 //!
 //! [`BatchSource::next_shard`]: crate::data::BatchSource::next_shard
-use crate::data::HostBatch;
 use crate::optim::{AdamW, OptimConfig};
 use crate::{Result, TrainError};
 use wog_dist::{Backend, DistError, GradBucketer, ProcessGroup};
@@ -158,36 +157,6 @@ impl DataParallel {
     /// Waits for every rank (end of the run: rank 0 has written its last checkpoint).
     pub fn barrier(&self, what: &str) -> Result<()> {
         self.pg.barrier().map_err(|e| derr(what, &self.pg, e))
-    }
-}
-
-impl HostBatch {
-    /// Rows `[start, start + len)` of this batch: every per-sample field sliced alike, the shape fields
-    /// copied (a per-sample field added to `HostBatch` must be sliced here too).
-    pub fn rows(&self, start: usize, len: usize) -> HostBatch {
-        let n = self.batch.max(1);
-        let cut = |v: &[u8]| {
-            let per = v.len() / n;
-            v[start * per..(start + len) * per].to_vec()
-        };
-        let cutf = |v: &[f32]| {
-            let per = v.len() / n;
-            v[start * per..(start + len) * per].to_vec()
-        };
-        HostBatch {
-            batch: len,
-            images: cut(&self.images),
-            instructions: self.instructions[start..start + len].to_vec(),
-            actions: cutf(&self.actions),
-            action_mask: cutf(&self.action_mask),
-            has_actions: cutf(&self.has_actions),
-            future_frames: self.future_frames.as_ref().map(|(f, d)| (*f, cut(d))),
-            future_features: self.future_features.as_ref().map(|(f, t, d, v)| (*f, *t, *d, cutf(v))),
-            image_features: self.image_features.as_ref().map(|(t, d, v)| (*t, *d, cutf(v))),
-            state: cutf(&self.state),
-            dataset: self.dataset[start..start + len].to_vec(),
-            ..self.clone()
-        }
     }
 }
 

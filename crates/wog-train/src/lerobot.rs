@@ -1,6 +1,6 @@
 //! LeRobot datasets and mixtures as a training source, through `wog-data`'s prefetching loader.
 
-use crate::data::{BatchSource, HostBatch};
+use crate::data::{BatchSource, HostBatch, HostFeatures, HostFrames};
 use crate::{Result, TrainError};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
@@ -162,11 +162,16 @@ impl BatchSource for LerobotSource {
         let b = self.loader.next_batch().map_err(derr)?;
         self.batches += 1;
         let n = b.batch_size;
-        let future_frames = (!b.future.is_empty()).then(|| (b.num_future, b.future));
-        let future_features = (!b.future_features.is_empty())
-            .then(|| (b.num_future, b.feature_shape.0, b.feature_shape.1, b.future_features));
+        let (tokens, dim) = b.feature_shape;
+        let future_frames = (!b.future.is_empty()).then(|| HostFrames { frames: b.num_future, data: b.future });
+        let future_features = (!b.future_features.is_empty()).then(|| HostFeatures {
+            frames: b.num_future,
+            tokens,
+            dim,
+            data: b.future_features,
+        });
         let image_features =
-            (!b.image_features.is_empty()).then(|| (b.feature_shape.0, b.feature_shape.1, b.image_features));
+            (!b.image_features.is_empty()).then(|| HostFeatures { frames: 1, tokens, dim, data: b.image_features });
         Ok(HostBatch {
             batch: n,
             height: b.height,

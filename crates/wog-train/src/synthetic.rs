@@ -9,7 +9,7 @@
 //! chance at 300 steps; 9 px: 59%; 13 px: 99% by step 250), and through the flow loss stage I then stays at
 //! the unconditional mixture for the test's budget.
 
-use crate::data::{BatchSource, HostBatch};
+use crate::data::{BatchSource, HostBatch, HostFrames};
 use crate::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -113,7 +113,7 @@ impl SyntheticSource {
         let has_actions = !rng.gen_bool(c.no_action_frac);
         let valid = if rng.gen_bool(c.episode_end_frac) { rng.gen_range(1..=c.horizon) } else { c.horizon };
         draw_dot(&mut out.images, c.image_size, c.dot_size, x0, y0, colour);
-        if let Some((_, frames)) = out.future_frames.as_mut() {
+        if let Some(HostFrames { data: frames, .. }) = out.future_frames.as_mut() {
             for k in 1..=c.num_future {
                 // Past the episode's end the future frame is clamped to the last frame.
                 let steps = (k * c.future_stride).min(valid) as f32;
@@ -171,7 +171,7 @@ impl BatchSource for SyntheticSource {
             actions: Vec::with_capacity(size * c.horizon * c.action_dim),
             action_mask: Vec::with_capacity(size * c.horizon),
             has_actions: Vec::with_capacity(size),
-            future_frames: Some((c.num_future, Vec::new())),
+            future_frames: Some(HostFrames { frames: c.num_future, data: Vec::new() }),
             future_features: None,
             image_features: None,
             state: Vec::new(),
