@@ -383,7 +383,7 @@ fn tick(v: f64) -> String {
     if a == 0.0 {
         "0".into()
     } else if !(1e-2..1e5).contains(&a) {
-        format!("{v:.0e}")
+        format!("{v:.1e}").replace(".0e", "e") // 2.5e-4 stays apart from 3e-4
     } else if a >= 100.0 {
         format!("{v:.0}")
     } else {
@@ -592,6 +592,7 @@ mod tests {
         assert_eq!(tick(0.25), "0.25");
         assert_eq!(tick(3000.0), "3000");
         assert_eq!(tick(3e-4), "3e-4");
+        assert_eq!(tick(2.5e-4), "2.5e-4");
         assert_eq!(tick(1.0), "1");
     }
 
