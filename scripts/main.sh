@@ -73,4 +73,5 @@ echo
 echo "[main] checkpoint: $out/stage2/checkpoints"
 echo "[main] curves:     $out/stage1_curves.png $out/stage2_curves.png"
 echo "[main] table:      $out/eval/results.md"
+echo "[main] report:     $out/eval/report.html (tables, chart and rollout videos in one page)"
 echo "[main] videos:     $out/eval/videos/"
