@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::sync::Arc;
 use wog_data::{Loader, LoaderConfig, Mixture, MixtureConfig, SampleSpec};
-pub use wog_policy::{ActionNorm, StateNorm};
+use wog_policy::{ActionNorm, StateNorm};
 
 /// `[data] kind = "lerobot"`: one dataset (`dataset`) or a mixture file (`mixture`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
