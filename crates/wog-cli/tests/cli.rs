@@ -211,12 +211,18 @@ fn cache_build_runs_the_model_encoder_once() {
     assert_ne!(PathBuf::from(other.trim()), dir);
 }
 
-#[test]
-fn act_unnormalises_with_the_checkpoint_norm_stats() {
+/// A copy of the shared test run's latest checkpoint folder, at `<tmp(name)>/ck`, for a test to edit.
+fn latest_checkpoint_copy(name: &str) -> PathBuf {
     let src = checkpoint().join("checkpoints");
     let step = std::fs::read_to_string(src.join("latest")).expect("latest").trim().to_string();
-    let ck = tmp("norm").join("ck");
+    let ck = tmp(name).join("ck");
     copy_dir(&src.join(&step), &ck);
+    ck
+}
+
+#[test]
+fn act_unnormalises_with_the_checkpoint_norm_stats() {
+    let ck = latest_checkpoint_copy("norm");
     let dir = ck.parent().unwrap().to_path_buf();
     let png = dir.join("x.png");
     write_png(&png, 32, 32);
@@ -291,10 +297,7 @@ fn train_eval_only_scores_a_checkpoint_on_held_out_data_and_writes_nothing() {
 /// before it existed (the model's seeded sampler, then the checkpoint's un-normalisation): equal to the last bit.
 #[test]
 fn wog_act_is_the_library_trained_policy_and_the_seeded_sampler() {
-    let src = checkpoint().join("checkpoints");
-    let step = std::fs::read_to_string(src.join("latest")).expect("latest").trim().to_string();
-    let ck = tmp("trained").join("ck");
-    copy_dir(&src.join(&step), &ck);
+    let ck = latest_checkpoint_copy("trained");
     let norm = serde_json::json!({
         "dataset": "test_ds", "action_key": "action", "mode": "mean_std",
         "stats": { "min": [0.0, 0.0], "max": [1.0, 1.0], "mean": [0.5, -0.25], "std": [2.0, 0.5], "count": [9, 9] }

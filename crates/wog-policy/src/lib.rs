@@ -40,6 +40,8 @@ pub enum PolicyError {
     Norm(String),
     #[error("observation {index}: {msg}")]
     Observation { index: usize, msg: String },
+    #[error("policy output: {0}")]
+    Output(String),
     #[error("--dtype: got `{0}`, expected f32 or bf16")]
     Dtype(String),
     #[error(transparent)]

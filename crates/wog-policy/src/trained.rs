@@ -200,7 +200,7 @@ impl TrainedPolicy {
         let flat = Vec::<f32>::try_from(&out.to_kind(Kind::Float).to_device(wog_nn::Device::Cpu).flatten(0, -1))
             .map_err(wog_nn::NnError::from)?;
         if flat.len() != obs.len() * h * d {
-            return Err(PolicyError::Norm(format!(
+            return Err(PolicyError::Output(format!(
                 "the policy returned {} values, expected {}x{h}x{d}",
                 flat.len(),
                 obs.len()
@@ -212,7 +212,7 @@ impl TrainedPolicy {
                 if let Some(n) = &self.norm {
                     n.unnormalise(&mut c)?;
                 }
-                ActionChunk::new(h, d, c).map_err(PolicyError::Norm)
+                ActionChunk::new(h, d, c).map_err(PolicyError::Output)
             })
             .collect()
     }
