@@ -42,10 +42,10 @@ pub struct VlmConfig {
     pub vision_pool: Option<i64>,
 }
 
-fn default_prompt() -> String {
+pub(crate) fn default_prompt() -> String {
     "What action should the robot take to {instruction}?".into()
 }
-fn default_max_text() -> usize {
+pub(crate) fn default_max_text() -> usize {
     48
 }
 

@@ -1,7 +1,7 @@
 //! The WoG policy (paper Figure 2), one module per box:
 //!
 //! - [`vlm`]: Prismatic VLM backbone → z (cognition token) and the last hidden states;
-//! - [`encoders`]: the frozen vision foundation models (DINOv2, SigLIP, Wan-VAE) of the future branch;
+//! - [`encoders`]: the encoder registry, the frozen vision foundation models of the future branch, and the VLM's assembly;
 //! - [`future`]: the future encoder — projections + Q-Former → O^c (stage I);
 //! - [`head`]: the DiT action head, rectified flow (τ = 0 noise → τ = 1 actions);
 //! - [`predictor`]: the condition predictor of stage II, 1 − cos toward O^c;
