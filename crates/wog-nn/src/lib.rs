@@ -26,6 +26,10 @@ pub enum NnError {
     Dtype { file: String, name: String, dtype: String },
     #[error("shape error: {0}")]
     Shape(String),
+    #[error("bad device `{0}`: expected cpu, auto, cuda or cuda:N")]
+    BadDevice(String),
+    #[error("bad dtype `{0}`: expected f32, bf16 or f16")]
+    BadDtype(String),
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),
     #[error("io: {0}")]
@@ -63,8 +67,8 @@ pub fn parse_device(s: &str) -> Result<Device> {
         s if s.starts_with("cuda:") => s[5..]
             .parse::<usize>()
             .map(Device::Cuda)
-            .map_err(|_| NnError::Shape(format!("bad device `{s}`: expected cpu, auto, cuda or cuda:N"))),
-        s => Err(NnError::Shape(format!("bad device `{s}`: expected cpu, auto, cuda or cuda:N"))),
+            .map_err(|_| NnError::BadDevice(s.to_string())),
+        s => Err(NnError::BadDevice(s.to_string())),
     }
 }
 
@@ -74,7 +78,7 @@ pub fn parse_kind(s: &str) -> Result<Kind> {
         "f32" | "float32" => Ok(Kind::Float),
         "bf16" | "bfloat16" => Ok(Kind::BFloat16),
         "f16" | "float16" => Ok(Kind::Half),
-        s => Err(NnError::Shape(format!("bad dtype `{s}`: expected f32, bf16 or f16"))),
+        s => Err(NnError::BadDtype(s.to_string())),
     }
 }
 
@@ -87,5 +91,22 @@ pub fn check_shape(what: &str, t: &Tensor, expected: &[i64]) -> Result<()> {
     } else {
         let exp: Vec<String> = expected.iter().map(|e| if *e < 0 { "_".into() } else { e.to_string() }).collect();
         Err(NnError::Shape(format!("{what}: got shape {got:?}, expected [{}]", exp.join(", "))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_device_and_dtype_strings_are_named_as_such() {
+        assert!(matches!(parse_device("cuda:1"), Ok(Device::Cuda(1))));
+        for bad in ["gpu", "cuda:x", ""] {
+            let e = parse_device(bad).unwrap_err();
+            assert!(matches!(e, NnError::BadDevice(_)), "{bad}: {e}");
+            assert!(e.to_string().starts_with(&format!("bad device `{bad}`")), "{e}");
+        }
+        assert!(matches!(parse_kind("bf16"), Ok(Kind::BFloat16)));
+        assert!(matches!(parse_kind("fp8"), Err(NnError::BadDtype(_))));
     }
 }

@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Mutex, MutexGuard};
 use wog_model::{Policy, PolicyConfig};
 use wog_nn::{Kind, Tensor};
-use wog_serve::{ActionChunk, Observation, PolicyBackend, ServeConfig, ServerMetadata};
+use wog_serve::{ActionChunk, BackendError, Observation, PolicyBackend, ServeConfig, ServerMetadata};
 
 /// Loads `model.safetensors` of a checkpoint into the policy: every tensor whose name and shape match.
 /// The VLM, future encoder and head must all be present; the predictor is taken when it fits (`strict`: always).
@@ -224,7 +224,7 @@ impl PolicyBackend for TrainedPolicy {
     }
 
     /// All observations stacked into one [b, H, W, 3] uint8 tensor, one forward pass.
-    fn infer_batch(&self, obs: &[Observation]) -> std::result::Result<Vec<ActionChunk>, String> {
-        self.act_batch(obs).map_err(|e| e.to_string())
+    fn infer_batch(&self, obs: &[Observation]) -> std::result::Result<Vec<ActionChunk>, BackendError> {
+        Ok(self.act_batch(obs)?)
     }
 }

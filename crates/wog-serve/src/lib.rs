@@ -34,4 +34,4 @@ pub use protocol::{
     MetaValue, Observation, Reply, ReplyTiming, ServerMetadata,
 };
 pub use server::{bind, request_seed, serve, serve_blocking, BoundServer, ServerHandle};
-pub use worker::PolicyBackend;
+pub use worker::{BackendError, PolicyBackend};

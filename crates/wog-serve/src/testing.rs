@@ -10,7 +10,7 @@ use std::sync::Mutex;
 use std::time::Duration;
 
 use crate::protocol::{ActionChunk, MetaValue, Observation, ServerMetadata};
-use crate::worker::PolicyBackend;
+use crate::worker::{BackendError, PolicyBackend};
 
 /// FNV-1a, 64 bit.
 pub fn fnv1a64(bytes: &[u8]) -> u64 {
@@ -82,14 +82,14 @@ impl PolicyBackend for DeterministicBackend {
         }
     }
 
-    fn infer_batch(&self, obs: &[Observation]) -> Result<Vec<ActionChunk>, String> {
-        self.batch_sizes.lock().map_err(|_| "batch log poisoned".to_string())?.push(obs.len());
+    fn infer_batch(&self, obs: &[Observation]) -> Result<Vec<ActionChunk>, BackendError> {
+        self.batch_sizes.lock().map_err(|_| "batch log poisoned")?.push(obs.len());
         let delay = self.batch_delay + self.per_item_delay * obs.len() as u32;
         if !delay.is_zero() {
             std::thread::sleep(delay);
         }
         if let Some(bad) = obs.iter().find(|o| Some(&o.prompt) == self.fail_prompt.as_ref()) {
-            return Err(format!("test backend refuses prompt '{}' (as configured)", bad.prompt));
+            return Err(format!("test backend refuses prompt '{}' (as configured)", bad.prompt).into());
         }
         Ok(obs.iter().map(|o| self.expected(o)).collect())
     }

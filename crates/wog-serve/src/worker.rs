@@ -19,9 +19,12 @@ pub trait PolicyBackend: Send + Sync + 'static {
     /// Sent to every client on connect.
     fn metadata(&self) -> ServerMetadata;
     /// One forward pass for several observations; returns one un-normalised `[horizon, action_dim]` chunk per
-    /// observation, in the same order. An `Err` is sent to the client as its error line.
-    fn infer_batch(&self, obs: &[Observation]) -> Result<Vec<ActionChunk>, String>;
+    /// observation, in the same order. An `Err` is sent to the client as its error line (its `Display`).
+    fn infer_batch(&self, obs: &[Observation]) -> Result<Vec<ActionChunk>, BackendError>;
 }
+
+/// What a [`PolicyBackend`] fails with: its own error type, boxed (the server only shows it to the client).
+pub type BackendError = Box<dyn std::error::Error + Send + Sync>;
 
 /// What the worker sends back for one observation: the chunk and the backend's forward time in ms.
 pub type JobResult = Result<(ActionChunk, f64), ServeError>;
@@ -89,7 +92,8 @@ fn call(backend: &dyn PolicyBackend, obs: &[Observation]) -> Result<(Vec<ActionC
             .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
             .unwrap_or_else(|| "unknown panic".into());
         format!("policy backend panicked: {msg}")
-    })??;
+    })?
+    .map_err(|e| e.to_string())?;
     let ms = t0.elapsed().as_secs_f64() * 1e3;
     if out.len() != obs.len() {
         return Err(format!("policy backend returned {} chunks for {} observations", out.len(), obs.len()));

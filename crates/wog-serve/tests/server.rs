@@ -225,7 +225,7 @@ impl wog_serve::PolicyBackend for PanickyBackend {
     fn metadata(&self) -> wog_serve::ServerMetadata {
         self.0.metadata()
     }
-    fn infer_batch(&self, obs: &[wog_serve::Observation]) -> Result<Vec<wog_serve::ActionChunk>, String> {
+    fn infer_batch(&self, obs: &[wog_serve::Observation]) -> Result<Vec<wog_serve::ActionChunk>, wog_serve::BackendError> {
         if obs.iter().any(|o| o.prompt == "boom") {
             panic!("backend exploded");
         }
@@ -264,13 +264,13 @@ impl wog_serve::PolicyBackend for SeedEcho {
             extras: vec![],
         }
     }
-    fn infer_batch(&self, obs: &[wog_serve::Observation]) -> Result<Vec<wog_serve::ActionChunk>, String> {
+    fn infer_batch(&self, obs: &[wog_serve::Observation]) -> Result<Vec<wog_serve::ActionChunk>, wog_serve::BackendError> {
         self.0.lock().unwrap().push(obs.len());
         obs.iter()
-            .map(|o| {
+            .map(|o| -> Result<_, wog_serve::BackendError> {
                 let s = o.noise_seed.ok_or("the server passed an observation without a noise_seed")?;
                 let data = (0..4).map(|i| ((s >> (48 - 16 * i)) & 0xffff) as f32).collect();
-                wog_serve::ActionChunk::new(4, 1, data)
+                Ok(wog_serve::ActionChunk::new(4, 1, data)?)
             })
             .collect()
     }

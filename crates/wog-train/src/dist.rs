@@ -43,12 +43,8 @@ pub fn micro_seed(step_seed: u64, j: usize) -> u64 {
     z ^ (z >> 31)
 }
 
-fn derr(what: &str, pg: &ProcessGroup, e: DistError) -> TrainError {
-    TrainError::Dist(format!(
-        "rank {} of {}: {what}: {e} (a peer rank exited or stalled: its own log says why)",
-        pg.rank(),
-        pg.world_size()
-    ))
+fn derr(what: &str, pg: &ProcessGroup, source: DistError) -> TrainError {
+    TrainError::Dist { rank: pg.rank(), world: pg.world_size(), what: what.to_string(), source }
 }
 
 /// This process's place in the data-parallel group (a one-rank no-op group when not launched distributed).
@@ -61,7 +57,7 @@ pub struct DataParallel {
 impl DataParallel {
     /// Joins the group the environment describes (see wog-dist's `DistConfig::from_env`).
     pub fn from_env(bucket_mb: f64) -> Result<Self> {
-        let pg = ProcessGroup::from_env().map_err(|e| TrainError::Dist(format!("joining the process group: {e}")))?;
+        let pg = ProcessGroup::from_env().map_err(TrainError::JoinGroup)?;
         if pg.world_size() > 1 {
             tracing::info!(rank = pg.rank(), world = pg.world_size(), backend = ?pg.backend(), "data-parallel group");
         }
@@ -211,7 +207,7 @@ impl Optimizer {
     }
 
     /// Restores a full state saved by [`Optimizer::state_tensors`] (each ZeRO-1 rank takes its own share).
-    pub fn load_state(&mut self, step: u64, get: impl Fn(&str) -> Option<Tensor>) -> std::result::Result<(), String> {
+    pub fn load_state(&mut self, step: u64, get: impl Fn(&str) -> Option<Tensor>) -> Result<()> {
         match self {
             Self::Replicated(a) => a.load_state(step, get),
             Self::Zero1(z) => z.local.load_state(step, get),
@@ -374,7 +370,7 @@ impl Zero1AdamW {
                 let t = own
                     .get(&key)
                     .or_else(|| got.get(&key))
-                    .ok_or_else(|| TrainError::Dist(format!("ZeRO-1: optimizer state `{key}` was not gathered")))?;
+                    .ok_or_else(|| TrainError::MissingState { key: key.clone() })?;
                 out.push((key, t.shallow_clone()));
             }
         }

@@ -47,10 +47,6 @@ pub struct LerobotSource {
     held: Option<(Vec<wog_data::Source>, Vec<f64>, LoaderConfig)>,
 }
 
-fn derr(e: wog_data::DataError) -> TrainError {
-    TrainError::Data(e.to_string())
-}
-
 impl LerobotSource {
     /// `cache_key`: (encoder name, weights fingerprint) of the model's single frozen encoder.
     pub fn open(cfg: &LerobotConfig, seed: u64, batch_size: usize, cache_key: Option<(&str, &str)>) -> Result<Self> {
@@ -70,15 +66,15 @@ impl LerobotSource {
                 },
                 None,
             )
-            .map_err(derr)?,
-            (None, Some(m)) => Mixture::load(m).map_err(derr)?,
+            ?,
+            (None, Some(m)) => Mixture::load(m)?,
             _ => return Err(TrainError::Config("data: give exactly one of data.dataset or data.mixture".into())),
         };
         let root = cfg.data_root.clone().unwrap_or_else(|| PathBuf::from("."));
         let mut lc = cfg.loader.clone();
         lc.batch_size = batch_size;
         lc.seed = seed;
-        let mut loader = Loader::from_mixture(&mix, &root, &cfg.sample, lc.clone()).map_err(derr)?;
+        let mut loader = Loader::from_mixture(&mix, &root, &cfg.sample, lc.clone())?;
         if cfg.cache_current_frame && !cfg.feature_cache {
             return Err(TrainError::Config("data.cache_current_frame needs data.feature_cache = true".into()));
         }
@@ -123,7 +119,7 @@ impl LerobotSource {
             let probs = loader.probs().to_vec();
             held = Some((held_out, probs.clone(), lc.clone()));
             drop(loader);
-            loader = Loader::new(train, probs, lc).map_err(derr)?;
+            loader = Loader::new(train, probs, lc)?;
         }
         Ok(Self { loader, batches: 0, batch_size, held })
     }
@@ -148,7 +144,7 @@ fn attach_cache(loader: Loader, encoder: &str, hash: &str, current: bool, lc: Lo
         sources.push(wog_data::Source { cache: Some(Arc::new(cache)), cache_current: current, ..s.clone() });
     }
     drop(loader);
-    Loader::new(sources, probs, lc).map_err(derr)
+    Ok(Loader::new(sources, probs, lc)?)
 }
 
 impl BatchSource for LerobotSource {
@@ -159,7 +155,7 @@ impl BatchSource for LerobotSource {
                 self.batch_size
             )));
         }
-        let b = self.loader.next_batch().map_err(derr)?;
+        let b = self.loader.next_batch()?;
         self.batches += 1;
         let n = b.batch_size;
         let (tokens, dim) = b.feature_shape;
@@ -199,7 +195,7 @@ impl BatchSource for LerobotSource {
     fn seek(&mut self, position: u64) -> Result<()> {
         self.batches = position / self.batch_size.max(1) as u64;
         let seed = self.loader.state().seed;
-        self.loader.restore(wog_data::LoaderState { seed, position: self.batches }).map_err(derr)
+        Ok(self.loader.restore(wog_data::LoaderState { seed, position: self.batches })?)
     }
 
     fn dataset_names(&self) -> Vec<String> {

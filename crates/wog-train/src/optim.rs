@@ -185,18 +185,14 @@ impl AdamW {
     }
 
     /// Restores the state saved by [`AdamW::state_tensors`]; `get` returns a saved tensor by name.
-    pub fn load_state(&mut self, step: u64, get: impl Fn(&str) -> Option<Tensor>) -> Result<(), String> {
+    pub fn load_state(&mut self, step: u64, get: impl Fn(&str) -> Option<Tensor>) -> crate::Result<()> {
         let _guard = wog_nn::no_grad_guard();
         for s in &mut self.slots {
             for (k, dst) in [("m", &mut s.m), ("v", &mut s.v)] {
                 let key = format!("{k}.{}", s.name);
-                let src = get(&key).ok_or_else(|| format!("optimizer state `{key}` is missing"))?;
+                let Some(src) = get(&key) else { return Err(crate::TrainError::MissingState { key }) };
                 if src.size() != dst.size() {
-                    return Err(format!(
-                        "optimizer state `{key}` has shape {:?}, expected {:?}",
-                        src.size(),
-                        dst.size()
-                    ));
+                    return Err(crate::TrainError::StateShape { key, got: src.size(), expected: dst.size() });
                 }
                 dst.copy_(&src.to_kind(Kind::Float));
             }

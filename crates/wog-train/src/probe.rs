@@ -76,10 +76,6 @@ struct Frames {
     state: Vec<f32>,
 }
 
-fn derr(e: impl std::fmt::Display) -> TrainError {
-    TrainError::Data(e.to_string())
-}
-
 /// Runs both diagnostics. `norm`: the checkpoint's action normalisation (needed for the action error);
 /// `every`: probe every n-th frame of each episode.
 pub fn run(
@@ -90,7 +86,7 @@ pub fn run(
     every: usize,
     seed: u64,
 ) -> Result<ProbeReport> {
-    let ds = LeRobotDataset::open(dataset).map_err(derr)?;
+    let ds = LeRobotDataset::open(dataset)?;
     let (enc, hash) = policy.frozen.cache_key().ok_or_else(|| {
         TrainError::Config("probe: the model's future branch has no single per-frame frozen encoder to cache".into())
     })?;
@@ -121,20 +117,20 @@ pub fn run(
     let mut adim = 0;
     for ep in 0..ds.num_episodes() {
         let meta = ds.episode(ep).clone();
-        let env = ds.episode_values(ep, env_key).map_err(derr)?;
+        let env = ds.episode_values(ep, env_key)?;
         env_dim = env.len() / meta.length.max(1);
-        let acts = ds.episode_values(ep, &action_key).map_err(derr)?;
+        let acts = ds.episode_values(ep, &action_key)?;
         adim = acts.len() / meta.length.max(1);
         for t in (0..meta.length).step_by(every.max(1)) {
             fr.episode.push(ep);
             cache.extend_frame(meta.from + t, &mut fr.features);
-            fr.instructions.push(ds.instruction(ep, t).map_err(derr)?.to_string());
+            fr.instructions.push(ds.instruction(ep, t)?.to_string());
             fr.env.extend_from_slice(&env[t * env_dim..(t + 1) * env_dim]);
             let (c, m) = wog_data::sample::action_chunk(acts, adim, t, horizon);
             fr.chunks.extend(c);
             fr.mask.extend(m.iter().map(|&b| b as u8 as f32));
             if let Some(k) = &state_key {
-                let mut row = wog_data::sample::feature_row(&ds, "probe", ep, t, k).map_err(derr)?;
+                let mut row = wog_data::sample::feature_row(&ds, "probe", ep, t, k)?;
                 norm.expect("checked above").normalise_state(&mut row)?;
                 fr.state.extend(row);
             }
@@ -142,11 +138,11 @@ pub fn run(
     }
     let n = fr.episode.len();
     if n < 8 || ds.num_episodes() < 2 {
-        return Err(TrainError::Data(format!("probe: {} has too few episodes/frames ({n})", dataset.display())));
+        return Err(TrainError::Probe(format!("{} has too few episodes/frames ({n})", dataset.display())));
     }
     if let Some(bad) = targets.iter().find(|t| t.to > env_dim) {
-        return Err(TrainError::Data(format!(
-            "probe: target {} [{}, {}) is past {env_key}'s {env_dim} dims",
+        return Err(TrainError::Probe(format!(
+            "target {} [{}, {}) is past {env_key}'s {env_dim} dims",
             bad.name, bad.from, bad.to
         )));
     }
@@ -203,7 +199,7 @@ pub fn run(
         Some(norm) => {
             let mut pred: Vec<f32> = Vec::with_capacity(n * horizon * adim);
             for s in &samples {
-                pred.extend(Vec::<f32>::try_from(s.to_kind(Kind::Float).flatten(0, -1)).map_err(derr)?);
+                pred.extend(Vec::<f32>::try_from(s.to_kind(Kind::Float).flatten(0, -1)).map_err(wog_nn::NnError::from)?);
             }
             norm.unnormalise(&mut pred)?;
             Some(action_error(&pred, &fr.chunks, &fr.mask, horizon, adim))
@@ -301,7 +297,7 @@ fn score(xf: &Tensor, yf: &Tensor, xt: &Tensor, yt: &Tensor, lambda: f64) -> Res
     let ym = yf.mean_dim(0, true, Kind::Double);
     let ys = yf.std_dim(0, true, true);
     let keep: Vec<i64> = Vec::<f64>::try_from(ys.flatten(0, -1))
-        .map_err(derr)?
+        .map_err(wog_nn::NnError::from)?
         .iter()
         .enumerate()
         .filter(|(_, &s)| s > 1e-9)
@@ -334,7 +330,7 @@ fn score(xf: &Tensor, yf: &Tensor, xt: &Tensor, yt: &Tensor, lambda: f64) -> Res
     let ss_tot = (&t - t.mean_dim(0, true, Kind::Double)).pow_tensor_scalar(2).sum_dim_intlist(0, false, Kind::Double);
     let frac: Tensor = ss_res / ss_tot.clamp_min(1e-12);
     let r2 = (frac.neg() + 1.0).mean(Kind::Double);
-    Ok(f64::try_from(r2).map_err(derr)?)
+    Ok(f64::try_from(r2).map_err(wog_nn::NnError::from)?)
 }
 
 /// The report as a markdown table (one row per input, one column per target) plus the action error.

@@ -128,13 +128,13 @@ impl Trainer {
             let prev = checkpoint::list(&root);
             let hint =
                 prev.iter().rev().nth(1).map(|p| format!(" (an earlier one: {})", p.display())).unwrap_or_default();
-            TrainError::Checkpoint(format!("{e}{hint}"))
+            TrainError::Resume { source: e, hint }
         })?;
         load_weights(&self.policy, &ck, true)?;
         let opt = ck.optimizer()?;
         self.optim
             .load_state(ck.state.optimizer_step, |n| opt.get(n).ok())
-            .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", ck.dir.display())))?;
+            .map_err(|e| TrainError::InCheckpoint { dir: ck.dir.clone(), source: Box::new(e) })?;
         if let Some(ema) = &mut self.ema {
             for (n, t) in ema.iter_mut() {
                 *t = opt.get(&format!("ema.{n}"))?.to_device(t.device());
@@ -153,7 +153,7 @@ impl Trainer {
         let main = self.dp.is_main();
         if main {
             std::fs::create_dir_all(&self.cfg.run.out_dir)
-                .map_err(|e| TrainError::Io(format!("{}: {e}", self.cfg.run.out_dir.display())))?;
+                .map_err(TrainError::io(&self.cfg.run.out_dir))?;
             wog_nn::io::write_atomic(
                 &self.cfg.run.out_dir.join("config.resolved.toml"),
                 self.cfg.resolved_toml()?.as_bytes(),
@@ -221,10 +221,7 @@ impl Trainer {
                 share.iter_mut().zip(&v[3..]).for_each(|(c, x)| *c = x.round() as usize);
             }
             if !l_tot.is_finite() {
-                return Err(TrainError::Diverged(format!(
-                    "step {}: loss is {l_tot}; lower optim.lr or check the data",
-                    self.step
-                )));
+                return Err(TrainError::Diverged { step: self.step, loss: l_tot });
             }
             let to = Instant::now();
             let lr = self.cfg.optim.lr_at(self.step as usize, total as usize);
