@@ -17,6 +17,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use anyhow::{anyhow, bail, Context};
+use wog_train::metrics::Curves;
 use plotters::coord::ranged1d::ValueFormatter;
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -52,19 +53,6 @@ const FONT_PATHS: [&str; 3] = [
 ];
 
 type Series = Vec<(f64, f64)>;
-
-/// The curves of one run, as (step, value) points in file order.
-#[derive(Debug, Default)]
-struct Curves {
-    flow: Series,
-    condition: Series,
-    lr: Series,
-    grad_norm: Series,
-    samples_per_s: Series,
-    eval_flow: Series,
-    eval_future: Series,
-    eval_cos: Series,
-}
 
 /// One run: its legend label, the config/model names from its `config.toml` (when present) and its curves.
 struct Run {
@@ -107,7 +95,7 @@ fn load(path: &Path) -> anyhow::Result<Run> {
         (parent(path), path.to_path_buf())
     };
     let text = std::fs::read_to_string(&metrics).with_context(|| format!("{}: cannot read", metrics.display()))?;
-    let curves = parse(&text, &metrics)?;
+    let curves = Curves::parse(&text, &metrics)?;
     let label = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| dir.display().to_string());
     let preset = ["config.resolved.toml", "config.toml"]
         .iter()
@@ -170,76 +158,6 @@ fn register_font() -> anyhow::Result<()> {
     })
     .clone()
     .map_err(|e| anyhow!(e))
-}
-
-/// A field that is absent or null gives None; a number gives Some; anything else is an error naming `what`.
-fn number(obj: &serde_json::Map<String, serde_json::Value>, key: &str, what: &str) -> anyhow::Result<Option<f64>> {
-    match obj.get(key) {
-        None | Some(serde_json::Value::Null) => Ok(None),
-        Some(v) => v.as_f64().map(Some).ok_or_else(|| anyhow!("{what}: `{key}` must be a number or null, got {v}")),
-    }
-}
-
-fn parse(text: &str, metrics: &Path) -> anyhow::Result<Curves> {
-    let mut c = Curves::default();
-    for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() {
-            continue;
-        }
-        let what = format!("{}:{}", metrics.display(), i + 1);
-        let value: serde_json::Value =
-            serde_json::from_str(line).map_err(|e| anyhow!("{what}: expected one JSON object per line ({e})"))?;
-        let obj = value.as_object().ok_or_else(|| anyhow!("{what}: expected a JSON object, got {value}"))?;
-        let step = number(obj, "step", &what)?.ok_or_else(|| anyhow!("{what}: expected a numeric `step`"))?;
-        if let Some(eval) = obj.get("eval").filter(|v| !v.is_null()) {
-            let eval = eval.as_object().ok_or_else(|| anyhow!("{what}: `eval` must be an object, got {eval}"))?;
-            let fields: [(&str, &mut Series); 3] = [
-                ("flow_from_z", &mut c.eval_flow),
-                ("flow_with_future", &mut c.eval_future),
-                ("condition_cos_mean", &mut c.eval_cos),
-            ];
-            push_fields(eval, fields, step, &what)?;
-            continue;
-        }
-        let fields: [(&str, &mut Series); 5] = [
-            ("flow", &mut c.flow),
-            ("condition", &mut c.condition),
-            ("lr", &mut c.lr),
-            ("grad_norm", &mut c.grad_norm),
-            ("samples_per_s", &mut c.samples_per_s),
-        ];
-        push_fields(obj, fields, step, &what)?;
-        // Runs written before `flow` was logged apart carry only `loss`.
-        if obj.get("flow").is_none() {
-            if let Some(v) = number(obj, "loss", &what)?.filter(|v| v.is_finite()) {
-                c.flow.push((step, v));
-            }
-        }
-    }
-    let all = [&c.flow, &c.condition, &c.lr, &c.grad_norm, &c.samples_per_s, &c.eval_flow, &c.eval_future, &c.eval_cos];
-    if all.iter().all(|s| s.is_empty()) {
-        bail!(
-            "{}: no metrics found (expected lines with `step` and `flow`/`loss`/`condition`/`lr`/`grad_norm`, or `eval`)",
-            metrics.display()
-        );
-    }
-    Ok(c)
-}
-
-/// Appends each present, finite `key` of `obj` to its series at `step`.
-fn push_fields<const N: usize>(
-    obj: &serde_json::Map<String, serde_json::Value>,
-    fields: [(&str, &mut Series); N],
-    step: f64,
-    what: &str,
-) -> anyhow::Result<()> {
-    for (key, points) in fields {
-        if let Some(v) = number(obj, key, what)?.filter(|v| v.is_finite()) {
-            points.push((step, v));
-        }
-    }
-    Ok(())
 }
 
 /// One curve of a panel: legend text, points, colour, dashed or solid, with dots at its points or not.
