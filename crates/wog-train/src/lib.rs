@@ -1,6 +1,7 @@
 //! The WoG trainer: one loop for stage I, stage II, fine-tuning and every ablation.
 
 pub mod bench;
+pub mod cache;
 pub mod config;
 pub mod data;
 pub mod dist;
