@@ -7,7 +7,11 @@
 For each task (default: the 10-task suite marked in tasks.toml) the scripted expert from
 `metaworld.policies` runs on the MT1 layouts of --seed (default 0, the training layouts; the
 evaluation layouts are seed 1 and are never used here). Only successful episodes are kept; an
-episode ends at the first step with info["success"] (or fails at the 500-step cap). If the
+episode succeeds at the first step with info["success"] (or fails at the 500-step cap), and its recording
+goes on for --hold more expert steps (default 30; 0 ends it at the success step). Without those frames a
+policy never sees the states around the goal that it reaches a little short or a little late: a
+privileged-state MLP on 20 reach demos succeeded on 0/20 held-out layouts when the demos ended at
+success and on 20/20 with 30 held frames (RESULTS.md, issue 12). If the
 50 layouts of --seed yield fewer than --episodes successes (door-open's expert fails a few),
 layouts are drawn from further seeds --seed + 1000, + 2000, ... (never the eval seed) to fill up;
 which (seed, layout) every episode came from is recorded in expert_success.json.
@@ -18,7 +22,8 @@ Dataset features (fps 80, Meta-World's control rate):
   observation.environment_state   float32 [39] full Meta-World observation (privileged; analysis only)
   action                          float32 [4]  xyz delta + gripper effort, clipped to [-1, 1]
   timestamp, frame_index, episode_index, index, task_index  (LeRobot defaults)
-Frame t holds the observation before action t; the last frame is the one whose action succeeded.
+Frame t holds the observation before action t; frame `success_step - 1` (expert_success.json) is the one whose
+action first succeeded, the --hold frames after it keep the expert acting.
 
 Also writes <out>/expert_success.json: per task the expert's success rate on the layouts tried,
 episodes kept, steps, and generation time.
@@ -56,15 +61,15 @@ FEATURES = {
 }
 
 
-def run_expert_episode(env: simlib.EpisodeEnv, policy, layout, record: bool = True) -> dict:
-    """Runs the scripted expert from `layout` until success or the step cap.
+def run_expert_episode(env: simlib.EpisodeEnv, policy, layout, record: bool = True, hold: int = 0) -> dict:
+    """Runs the scripted expert from `layout` until success (then `hold` more steps) or the step cap.
 
-    Returns {"success", "steps", and (if record) "images" [T,H,W,3] u8, "state" [T,4],
-    "env_state" [T,39], "action" [T,4] float32, "render_s"}.
+    Returns {"success", "success_step" (steps up to and including the first success), "steps" (recorded),
+    and (if record) "images" [T,H,W,3] u8, "state" [T,4], "env_state" [T,39], "action" [T,4] float32, "render_s"}.
     """
     img, obs = env.reset(layout)
     images, states, env_states, actions = [], [], [], []
-    success, render_s = False, 0.0
+    success, success_step, render_s = False, 0, 0.0
     for _ in range(env.max_steps):
         a = np.clip(policy.get_action(obs), -1.0, 1.0).astype(np.float32)
         if record:
@@ -73,16 +78,15 @@ def run_expert_episode(env: simlib.EpisodeEnv, policy, layout, record: bool = Tr
             env_states.append(np.asarray(obs, dtype=np.float32))
         actions.append(a)
         obs, _, _, truncated, info = env.step(a)
-        if info.get("success", 0.0) > 0.5:
-            success = True
-            break
-        if truncated:
+        if not success and info.get("success", 0.0) > 0.5:
+            success, success_step = True, len(actions)
+        if (success and len(actions) >= success_step + hold) or truncated:
             break
         if record:
             t0 = time.perf_counter()
             img = env.render()
             render_s += time.perf_counter() - t0
-    out = {"success": success, "steps": len(actions), "render_s": render_s}
+    out = {"success": success, "success_step": success_step, "steps": len(actions), "render_s": render_s}
     if record:
         out.update(
             images=np.stack(images),
@@ -108,7 +112,7 @@ def generate_task(job) -> tuple[dict, list[dict]]:
 
     Picklable in and out, so that --workers can run tasks in separate processes.
     """
-    task, instruction, episodes, train_seed, eval_seed, max_attempts, progress = job
+    task, instruction, episodes, train_seed, eval_seed, max_attempts, hold, progress = job
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
     t0 = time.perf_counter()
     env = simlib.EpisodeEnv(task)
@@ -121,12 +125,12 @@ def generate_task(job) -> tuple[dict, list[dict]]:
                 break
             # Pass 1 without rendering (physics only, fast): failed layouts cost no frames.
             # Expert and simulator are deterministic, so pass 2 replays the same episode.
-            probe = run_expert_episode(env, policy, layout, record=False)
+            probe = run_expert_episode(env, policy, layout, record=False, hold=hold)
             tried += 1
             if not probe["success"]:
                 failures.append({"seed": seed, "layout": li, "steps": probe["steps"]})
                 continue
-            ep = run_expert_episode(env, policy, layout)
+            ep = run_expert_episode(env, policy, layout, hold=hold)
             render_s += ep["render_s"]
             if not ep["success"] or ep["steps"] != probe["steps"]:
                 raise RuntimeError(f"{task} seed {seed} layout {li}: expert replay was not deterministic")
@@ -134,7 +138,7 @@ def generate_task(job) -> tuple[dict, list[dict]]:
             if progress and len(kept) % 10 == 0:
                 print(f"  {task}: {len(kept)}/{episodes} demos ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
             frames += ep["steps"]
-            sources.append({"seed": seed, "layout": li, "steps": ep["steps"]})
+            sources.append({"seed": seed, "layout": li, "steps": ep["steps"], "success_step": ep["success_step"]})
         if len(kept) >= episodes or tried >= max_attempts:
             break
     env.close()
@@ -146,6 +150,8 @@ def generate_task(job) -> tuple[dict, list[dict]]:
         "attempts": tried,
         "expert_success_rate": len(kept) / tried if tried else 0.0,
         "failures": failures,
+        "hold": hold,
+        "success_step_mean": float(np.mean([e["success_step"] for e in kept])) if kept else 0.0,
         "steps_mean": float(np.mean(steps)) if steps else 0.0,
         "steps_min": int(min(steps)) if steps else 0,
         "steps_max": int(max(steps)) if steps else 0,
@@ -165,6 +171,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=simlib.TRAIN_SEED, help="MT1 benchmark seed of the layouts (default 0)")
     ap.add_argument("--eval-seed", type=int, default=simlib.EVAL_SEED, help="never used for demos (default 1)")
     ap.add_argument("--max-attempts", type=int, default=200, help="give up on a task after this many episodes")
+    ap.add_argument("--hold", type=int, default=30, help="expert steps recorded after the first success (default 30)")
     ap.add_argument("--crf", type=int, default=23, help="h264 quality (LeRobot's default is 30; lower is better)")
     ap.add_argument("--gop", type=int, default=2, help="keyframe interval (LeRobot's default g=2: fast seeking)")
     ap.add_argument("--workers", type=int, default=1, help="tasks generated in parallel processes (default 1)")
@@ -202,7 +209,7 @@ def main(argv=None) -> int:
     }
     t_all = time.perf_counter()
     jobs = [
-        (task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, not args.no_progress)
+        (task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, args.hold, not args.no_progress)
         for task, instr in tasks
     ]
     if args.workers > 1:

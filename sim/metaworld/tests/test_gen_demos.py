@@ -129,6 +129,19 @@ def test_expert_report(dataset):
     assert all(e["seed"] != 1 for e in t["episodes"])
 
 
+def test_episodes_record_the_hold_frames_after_success(dataset):
+    r = json.loads((dataset / "expert_success.json").read_text())["tasks"]["reach-v3"]
+    assert r["hold"] == 30
+    for e in r["episodes"]:
+        assert e["steps"] == e["success_step"] + 30, e
+    # The first success is at success_step, not at the episode's end; hold=0 ends it there.
+    env = simlib.EpisodeEnv("reach-v3")
+    lay = simlib.layouts("reach-v3", simlib.TRAIN_SEED)[r["episodes"][0]["layout"]]
+    short = gen_demos.run_expert_episode(env, simlib.expert_policy("reach-v3"), lay, record=False, hold=0)
+    env.close()
+    assert short["success"] and short["steps"] == short["success_step"] == r["episodes"][0]["success_step"]
+
+
 def test_render_settings_and_rotation():
     env = simlib.make_env("reach-v3")
     env.set_task(simlib.layouts("reach-v3", 0)[0])
