@@ -13,39 +13,72 @@ pub struct BenchArgs<'a> {
     pub steps: usize,
     pub torch: bool,
     pub out: Option<&'a Path>,
+    /// Comma list of f32, bf16, auto (auto: f32, and bf16 too where this machine's bf16 matmul is faster).
+    pub dtypes: &'a str,
+}
+
+/// The dtypes `--dtypes` names, in order, without repeats.
+fn dtypes(list: &str) -> Result<Vec<&'static str>> {
+    let mut out: Vec<&'static str> = Vec::new();
+    for d in list.split(',').map(str::trim).filter(|d| !d.is_empty()) {
+        let add: Vec<&'static str> = match d {
+            "f32" => vec!["f32"],
+            "bf16" => vec!["bf16"],
+            "auto" => {
+                let c = wog_nn::autocast::resolve_dtype("auto", wog_nn::Device::Cpu)?;
+                tracing::info!("{}", c.reason);
+                if c.kind == Kind::BFloat16 {
+                    vec!["f32", "bf16"]
+                } else {
+                    vec!["f32"]
+                }
+            }
+            other => anyhow::bail!("--dtypes: `{other}`: expected a comma list of f32, bf16, auto"),
+        };
+        for a in add {
+            if !out.contains(&a) {
+                out.push(a);
+            }
+        }
+    }
+    anyhow::ensure!(!out.is_empty(), "--dtypes: name at least one of f32, bf16, auto");
+    Ok(out)
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {
     let cfg = PolicyConfig::from_file(a.model)?;
-    let f32_ = time_preset(&cfg, a.batch, a.steps, Kind::Float)?;
-    let (train32, inf32) = (f32_.train_step_ms, f32_.chunk_ms);
-    let bf16 = time_preset(&cfg, a.batch, a.steps, Kind::BFloat16).map(|t| (t.train_step_ms, t.chunk_ms));
-    let torch = if a.torch { Some(torch_reference(a.model, a.batch, a.steps)?) } else { None };
+    let dts = dtypes(a.dtypes)?;
+    let mut ours = Vec::new();
+    for d in &dts {
+        let kind = if *d == "bf16" { Kind::BFloat16 } else { Kind::Float };
+        ours.push(time_preset(&cfg, a.batch, a.steps, kind)?);
+    }
+    let torch = if a.torch { Some(torch_reference(a.model, a.batch, a.steps, &dts.join(","))?) } else { None };
+    let cols = |what: &str| dts.iter().map(|d| format!(" {what} {d} (ms) |")).collect::<String>();
     let mut md = format!(
-        "\n### `{}` (batch {}, {} timed steps, {} threads)\n\n| impl | train step f32 (ms) | train step bf16 (ms) | chunk inference f32 (ms) | chunk inference bf16 (ms) |\n|---|---|---|---|---|\n",
+        "\n### `{}` (batch {}, {} timed steps, {} threads)\n\n| impl |{}{}\n|---|{}\n",
         a.model.display(),
         a.batch,
         a.steps,
-        wog_nn::get_num_threads()
+        wog_nn::get_num_threads(),
+        cols("train step"),
+        cols("chunk inference"),
+        "---|".repeat(2 * dts.len())
     );
-    let (tb, ib) = match &bf16 {
-        Ok((t, i)) => (format!("{t:.1}"), format!("{i:.1}")),
-        Err(e) => (format!("n/a ({e})"), "n/a".into()),
+    let row = |train: Vec<f64>, chunk: Vec<f64>, fmt: &dyn Fn(f64) -> String| {
+        train.into_iter().chain(chunk).map(|v| format!(" {} |", fmt(v))).collect::<String>()
     };
-    md += &format!("| wog (tch) | {train32:.1} | {tb} | {inf32:.1} | {ib} |\n");
+    let ms = |v: f64| format!("{v:.1}");
+    let (tw, cw): (Vec<f64>, Vec<f64>) = ours.iter().map(|t| (t.train_step_ms, t.chunk_ms)).unzip();
+    md += &format!("| wog (tch) |{}\n", row(tw.clone(), cw.clone(), &ms));
     if let Some(t) = &torch {
         let g = |k: &str, d: &str| t[k][d].as_f64().unwrap_or(f64::NAN);
-        md += &format!(
-            "| PyTorch reference | {:.1} | {:.1} | {:.1} | {:.1} |\n| ratio wog / PyTorch | {:.2} | {} | {:.2} | {} |\n",
-            g("train_step_ms", "f32"),
-            g("train_step_ms", "bf16"),
-            g("infer_ms", "f32"),
-            g("infer_ms", "bf16"),
-            train32 / g("train_step_ms", "f32"),
-            bf16.as_ref().map(|(t, _)| format!("{:.2}", t / g("train_step_ms", "bf16"))).unwrap_or("n/a".into()),
-            inf32 / g("infer_ms", "f32"),
-            bf16.as_ref().map(|(_, i)| format!("{:.2}", i / g("infer_ms", "bf16"))).unwrap_or("n/a".into()),
-        );
+        let tt: Vec<f64> = dts.iter().map(|d| g("train_step_ms", d)).collect();
+        let tc: Vec<f64> = dts.iter().map(|d| g("infer_ms", d)).collect();
+        md += &format!("| PyTorch reference |{}\n", row(tt.clone(), tc.clone(), &ms));
+        let ratio: Vec<f64> = tw.iter().zip(&tt).chain(cw.iter().zip(&tc)).map(|(a, b)| a / b).collect();
+        let (rt, rc) = ratio.split_at(dts.len());
+        md += &format!("| ratio wog / PyTorch |{}\n", row(rt.to_vec(), rc.to_vec(), &|v| format!("{v:.2}")));
     }
     println!("{md}");
     if let Some(out) = a.out {

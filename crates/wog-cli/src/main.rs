@@ -75,6 +75,9 @@ enum Cmd {
         /// Append the markdown table to this file.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Dtypes to time, comma-separated: f32, bf16, auto (f32, plus bf16 where this machine runs it faster).
+        #[arg(long, default_value = "auto")]
+        dtypes: String,
     },
     /// One-off prediction from the shell: image + instruction -> a [horizon, action_dim] chunk.
     Act {
@@ -89,7 +92,8 @@ enum Cmd {
         resize: bool,
         #[arg(long, default_value = "cpu")]
         device: String,
-        /// Inference dtype: f32, or bf16 (autocast), as `wog serve --dtype`.
+        /// Inference dtype: f32 (the default here, so a one-off answer is the same on every machine), bf16
+        /// (autocast) or auto, as `wog serve --dtype`.
         #[arg(long, default_value = "f32")]
         dtype: String,
         /// Seed of the sampler's initial noise (default: the seed a fresh `wog serve` gives its first request).
@@ -238,8 +242,8 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Params { model, json } => params::run(&model, json),
         Cmd::Plot { runs, out, title } => plot::run(&runs, &out, title.as_deref()),
-        Cmd::Bench { model, batch, steps, torch, out } => {
-            bench::run(bench::BenchArgs { model: &model, batch, steps, torch, out: out.as_deref() })
+        Cmd::Bench { model, batch, steps, torch, out, dtypes } => {
+            bench::run(bench::BenchArgs { model: &model, batch, steps, torch, out: out.as_deref(), dtypes: &dtypes })
         }
         Cmd::Act { checkpoint, image, prompt, resize, device, dtype, seed } => {
             serve::act(&checkpoint, &image, &prompt, resize, &device, &dtype, seed)

@@ -17,12 +17,12 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use anyhow::{anyhow, bail, Context};
-use wog_train::metrics::Curves;
 use plotters::coord::ranged1d::ValueFormatter;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::FontStyle;
+use wog_train::metrics::Curves;
 
 /// Width of the PNG in pixels.
 pub const WIDTH: u32 = 1500;

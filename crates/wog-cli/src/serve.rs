@@ -27,9 +27,10 @@ pub struct ServeArgs {
     pub resize: bool,
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Inference dtype: f32, or bf16 (libtorch's autocast from the f32 weights; 1.6x faster chunks at the
-    /// Meta-World size on this CPU, BENCHMARKS.md).
-    #[arg(long, default_value = "f32")]
+    /// Inference dtype: auto (bf16 where a start-up matmul probe finds it faster, else f32; the log says which
+    /// and why), f32, or bf16 (libtorch's autocast from the f32 weights: 1.6x faster chunks on an AVX512-BF16 CPU,
+    /// ~100x slower on one without fast bf16, BENCHMARKS.md).
+    #[arg(long, default_value = "auto")]
     pub dtype: String,
     /// Server seed: request r of connection c samples its noise from seed mix(N, c, r) unless the
     /// request carries `noise_seed`, so answers never depend on batching.

@@ -28,7 +28,7 @@ pub enum NnError {
     Shape(String),
     #[error("bad device `{0}`: expected cpu, auto, cuda or cuda:N")]
     BadDevice(String),
-    #[error("bad dtype `{0}`: expected f32, bf16 or f16")]
+    #[error("bad dtype `{0}`: expected f32, bf16, f16 or (where a policy acts) auto")]
     BadDtype(String),
     #[error("torch: {0}")]
     Torch(#[from] tch::TchError),
@@ -64,10 +64,9 @@ pub fn parse_device(s: &str) -> Result<Device> {
         "cpu" => Ok(Device::Cpu),
         "auto" => Ok(best_device()),
         "cuda" => Ok(Device::Cuda(0)),
-        s if s.starts_with("cuda:") => s[5..]
-            .parse::<usize>()
-            .map(Device::Cuda)
-            .map_err(|_| NnError::BadDevice(s.to_string())),
+        s if s.starts_with("cuda:") => {
+            s[5..].parse::<usize>().map(Device::Cuda).map_err(|_| NnError::BadDevice(s.to_string()))
+        }
         s => Err(NnError::BadDevice(s.to_string())),
     }
 }

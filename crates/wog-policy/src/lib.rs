@@ -42,7 +42,7 @@ pub enum PolicyError {
     Observation { index: usize, msg: String },
     #[error("policy output: {0}")]
     Output(String),
-    #[error("--dtype: got `{0}`, expected f32 or bf16")]
+    #[error("--dtype: got `{0}`, expected f32, bf16 or auto")]
     Dtype(String),
     #[error(transparent)]
     Model(#[from] wog_model::PolicyError),

@@ -83,10 +83,17 @@ pub struct TrainedPolicy {
 
 impl TrainedPolicy {
     /// Loads a checkpoint (a `step-N` folder, its `checkpoints/` parent or a run's out_dir) on `device`
-    /// (`cpu`, `cuda`, `cuda:N`, `mps`) to act in `dtype` (`f32` or `bf16`).
+    /// (`cpu`, `cuda`, `cuda:N`) to act in `dtype`: `f32`, `bf16` (autocast from the f32 weights), or `auto` (bf16
+    /// only where a short matmul probe finds it faster; the log says which and why, and an explicit `bf16` on a
+    /// CPU without fast bf16 is warned about with the measured ratio).
     pub fn load(path: &Path, device: &str, dtype: &str) -> Result<Self> {
-        let compute = wog_nn::autocast::compute_kind(dtype).ok_or_else(|| PolicyError::Dtype(dtype.into()))?;
         let device = wog_nn::parse_device(device)?;
+        let choice = wog_nn::autocast::resolve_dtype(dtype, device).map_err(|_| PolicyError::Dtype(dtype.into()))?;
+        match choice.bf16_over_f32 {
+            Some(r) if choice.kind == Kind::BFloat16 && r > 1.0 => tracing::warn!("{}", choice.reason),
+            _ => tracing::info!("{}", choice.reason),
+        }
+        let compute = choice.kind;
         let (policy, ck) = load_model(path, device)?;
         let norm = ActionNorm::from_checkpoint(&ck)?;
         Ok(Self::from_policy(policy, norm).with_compute(compute))

@@ -85,15 +85,16 @@ impl InferenceQueue {
 /// Calls the backend, converting panics and malformed outputs into errors.
 fn call(backend: &dyn PolicyBackend, obs: &[Observation]) -> Result<(Vec<ActionChunk>, f64), String> {
     let t0 = Instant::now();
-    let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| backend.infer_batch(obs))).map_err(|p| {
-        let msg = p
-            .downcast_ref::<String>()
-            .cloned()
-            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
-            .unwrap_or_else(|| "unknown panic".into());
-        format!("policy backend panicked: {msg}")
-    })?
-    .map_err(|e| e.to_string())?;
+    let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| backend.infer_batch(obs)))
+        .map_err(|p| {
+            let msg = p
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown panic".into());
+            format!("policy backend panicked: {msg}")
+        })?
+        .map_err(|e| e.to_string())?;
     let ms = t0.elapsed().as_secs_f64() * 1e3;
     if out.len() != obs.len() {
         return Err(format!("policy backend returned {} chunks for {} observations", out.len(), obs.len()));

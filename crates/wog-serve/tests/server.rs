@@ -225,7 +225,10 @@ impl wog_serve::PolicyBackend for PanickyBackend {
     fn metadata(&self) -> wog_serve::ServerMetadata {
         self.0.metadata()
     }
-    fn infer_batch(&self, obs: &[wog_serve::Observation]) -> Result<Vec<wog_serve::ActionChunk>, wog_serve::BackendError> {
+    fn infer_batch(
+        &self,
+        obs: &[wog_serve::Observation],
+    ) -> Result<Vec<wog_serve::ActionChunk>, wog_serve::BackendError> {
         if obs.iter().any(|o| o.prompt == "boom") {
             panic!("backend exploded");
         }
@@ -264,7 +267,10 @@ impl wog_serve::PolicyBackend for SeedEcho {
             extras: vec![],
         }
     }
-    fn infer_batch(&self, obs: &[wog_serve::Observation]) -> Result<Vec<wog_serve::ActionChunk>, wog_serve::BackendError> {
+    fn infer_batch(
+        &self,
+        obs: &[wog_serve::Observation],
+    ) -> Result<Vec<wog_serve::ActionChunk>, wog_serve::BackendError> {
         self.0.lock().unwrap().push(obs.len());
         obs.iter()
             .map(|o| -> Result<_, wog_serve::BackendError> {

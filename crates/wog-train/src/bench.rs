@@ -49,7 +49,8 @@ pub fn time_preset(cfg: &PolicyConfig, b: i64, steps: usize, kind: Kind) -> Resu
     policy.apply_objective(&obj);
     let params: Vec<(String, Tensor)> =
         wog_nn::io::named_variables(&policy.vs).into_iter().filter(|(_, t)| t.requires_grad()).collect();
-    let ocfg: OptimConfig = toml::from_str("lr = 1e-4\nweight_decay = 0.0").map_err(|e| TrainError::Config(e.to_string()))?;
+    let ocfg: OptimConfig =
+        toml::from_str("lr = 1e-4\nweight_decay = 0.0").map_err(|e| TrainError::Config(e.to_string()))?;
     let mut opt = AdamW::new(&ocfg, params);
     let batch = random_batch(cfg, b);
     let mut train = Vec::new();
@@ -82,15 +83,16 @@ pub fn time_preset(cfg: &PolicyConfig, b: i64, steps: usize, kind: Kind) -> Resu
     Ok(Timing { train_step_ms: median(train), chunk_ms: median(chunk) })
 }
 
-/// Runs `bench/torch_reference.py` (under `$WOG_ROOT`) on the same preset: its JSON line
-/// (`train_step_ms` / `infer_ms`, each by dtype).
-pub fn torch_reference(model: &Path, batch: i64, steps: usize) -> Result<serde_json::Value> {
+/// Runs `bench/torch_reference.py` (under `$WOG_ROOT`) on the same preset in `dtypes` (comma list of f32, bf16):
+/// its JSON line (`train_step_ms` / `infer_ms`, each by dtype).
+pub fn torch_reference(model: &Path, batch: i64, steps: usize, dtypes: &str) -> Result<serde_json::Value> {
     let root = std::env::var("WOG_ROOT").unwrap_or_else(|_| ".".into());
     let py = Path::new(&root).join(".venv/bin/python");
     let script = Path::new(&root).join("bench/torch_reference.py");
     let out = std::process::Command::new(&py)
         .arg(&script)
         .args(["--preset", &model.display().to_string(), "--batch", &batch.to_string(), "--steps", &steps.to_string()])
+        .args(["--dtypes", dtypes])
         .output()
         .map_err(TrainError::io(&py))?;
     if !out.status.success() {

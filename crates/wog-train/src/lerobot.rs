@@ -65,8 +65,7 @@ impl LerobotSource {
                     .map_err(|e| TrainError::Config(e.to_string()))?],
                 },
                 None,
-            )
-            ?,
+            )?,
             (None, Some(m)) => Mixture::load(m)?,
             _ => return Err(TrainError::Config("data: give exactly one of data.dataset or data.mixture".into())),
         };

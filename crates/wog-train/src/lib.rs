@@ -45,7 +45,9 @@ pub enum TrainError {
     Probe(String),
     #[error("distributed: joining the process group: {0}")]
     JoinGroup(#[source] wog_dist::DistError),
-    #[error("distributed: rank {rank} of {world}: {what}: {source} (a peer rank exited or stalled: its own log says why)")]
+    #[error(
+        "distributed: rank {rank} of {world}: {what}: {source} (a peer rank exited or stalled: its own log says why)"
+    )]
     Dist {
         rank: usize,
         world: usize,

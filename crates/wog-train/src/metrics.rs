@@ -63,7 +63,11 @@ pub fn read(path: &Path) -> Result<Vec<serde_json::Value>> {
     text.lines()
         .enumerate()
         .map(|(i, l)| {
-            serde_json::from_str(l).map_err(|source| TrainError::MetricsLine { path: path.to_path_buf(), line: i + 1, source })
+            serde_json::from_str(l).map_err(|source| TrainError::MetricsLine {
+                path: path.to_path_buf(),
+                line: i + 1,
+                source,
+            })
         })
         .collect()
 }
@@ -98,54 +102,56 @@ fn number(obj: &serde_json::Map<String, serde_json::Value>, key: &str, what: &st
 }
 
 impl Curves {
-/// Parses the text of a `metrics.jsonl` (`metrics` names it in errors); fails when a line is not a JSON object
-/// with a numeric `step`, or when no line carries any curve.
-pub fn parse(text: &str, metrics: &Path) -> Result<Curves> {
-    let mut c = Curves::default();
-    for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() {
-            continue;
-        }
-        let what = format!("{}:{}", metrics.display(), i + 1);
-        let value: serde_json::Value =
-            serde_json::from_str(line).map_err(|e| bad(&what, format!("expected one JSON object per line ({e})")))?;
-        let obj = value.as_object().ok_or_else(|| bad(&what, format!("expected a JSON object, got {value}")))?;
-        let step = number(obj, "step", &what)?.ok_or_else(|| bad(&what, "expected a numeric `step`".into()))?;
-        if let Some(eval) = obj.get("eval").filter(|v| !v.is_null()) {
-            let eval = eval.as_object().ok_or_else(|| bad(&what, format!("`eval` must be an object, got {eval}")))?;
-            let fields: [(&str, &mut Series); 3] = [
-                ("flow_from_z", &mut c.eval_flow),
-                ("flow_with_future", &mut c.eval_future),
-                ("condition_cos_mean", &mut c.eval_cos),
+    /// Parses the text of a `metrics.jsonl` (`metrics` names it in errors); fails when a line is not a JSON object
+    /// with a numeric `step`, or when no line carries any curve.
+    pub fn parse(text: &str, metrics: &Path) -> Result<Curves> {
+        let mut c = Curves::default();
+        for (i, line) in text.lines().enumerate() {
+            let line = line.trim();
+            if line.is_empty() {
+                continue;
+            }
+            let what = format!("{}:{}", metrics.display(), i + 1);
+            let value: serde_json::Value = serde_json::from_str(line)
+                .map_err(|e| bad(&what, format!("expected one JSON object per line ({e})")))?;
+            let obj = value.as_object().ok_or_else(|| bad(&what, format!("expected a JSON object, got {value}")))?;
+            let step = number(obj, "step", &what)?.ok_or_else(|| bad(&what, "expected a numeric `step`".into()))?;
+            if let Some(eval) = obj.get("eval").filter(|v| !v.is_null()) {
+                let eval =
+                    eval.as_object().ok_or_else(|| bad(&what, format!("`eval` must be an object, got {eval}")))?;
+                let fields: [(&str, &mut Series); 3] = [
+                    ("flow_from_z", &mut c.eval_flow),
+                    ("flow_with_future", &mut c.eval_future),
+                    ("condition_cos_mean", &mut c.eval_cos),
+                ];
+                push_fields(eval, fields, step, &what)?;
+                continue;
+            }
+            let fields: [(&str, &mut Series); 5] = [
+                ("flow", &mut c.flow),
+                ("condition", &mut c.condition),
+                ("lr", &mut c.lr),
+                ("grad_norm", &mut c.grad_norm),
+                ("samples_per_s", &mut c.samples_per_s),
             ];
-            push_fields(eval, fields, step, &what)?;
-            continue;
-        }
-        let fields: [(&str, &mut Series); 5] = [
-            ("flow", &mut c.flow),
-            ("condition", &mut c.condition),
-            ("lr", &mut c.lr),
-            ("grad_norm", &mut c.grad_norm),
-            ("samples_per_s", &mut c.samples_per_s),
-        ];
-        push_fields(obj, fields, step, &what)?;
-        // Runs written before `flow` was logged apart carry only `loss`.
-        if obj.get("flow").is_none() {
-            if let Some(v) = number(obj, "loss", &what)?.filter(|v| v.is_finite()) {
-                c.flow.push((step, v));
+            push_fields(obj, fields, step, &what)?;
+            // Runs written before `flow` was logged apart carry only `loss`.
+            if obj.get("flow").is_none() {
+                if let Some(v) = number(obj, "loss", &what)?.filter(|v| v.is_finite()) {
+                    c.flow.push((step, v));
+                }
             }
         }
-    }
-    let all = [&c.flow, &c.condition, &c.lr, &c.grad_norm, &c.samples_per_s, &c.eval_flow, &c.eval_future, &c.eval_cos];
-    if all.iter().all(|s| s.is_empty()) {
-        return Err(bad(
+        let all =
+            [&c.flow, &c.condition, &c.lr, &c.grad_norm, &c.samples_per_s, &c.eval_flow, &c.eval_future, &c.eval_cos];
+        if all.iter().all(|s| s.is_empty()) {
+            return Err(bad(
             &metrics.display().to_string(),
             "no metrics found (expected lines with `step` and `flow`/`loss`/`condition`/`lr`/`grad_norm`, or `eval`)".into(),
         ));
+        }
+        Ok(c)
     }
-    Ok(c)
-}
 }
 
 /// Appends each present, finite `key` of `obj` to its series at `step`.
@@ -162,4 +168,3 @@ fn push_fields<const N: usize>(
     }
     Ok(())
 }
-

@@ -199,7 +199,9 @@ pub fn run(
         Some(norm) => {
             let mut pred: Vec<f32> = Vec::with_capacity(n * horizon * adim);
             for s in &samples {
-                pred.extend(Vec::<f32>::try_from(s.to_kind(Kind::Float).flatten(0, -1)).map_err(wog_nn::NnError::from)?);
+                pred.extend(
+                    Vec::<f32>::try_from(s.to_kind(Kind::Float).flatten(0, -1)).map_err(wog_nn::NnError::from)?,
+                );
             }
             norm.unnormalise(&mut pred)?;
             Some(action_error(&pred, &fr.chunks, &fr.mask, horizon, adim))

@@ -152,8 +152,7 @@ impl Trainer {
         let total = self.cfg.run.steps as u64;
         let main = self.dp.is_main();
         if main {
-            std::fs::create_dir_all(&self.cfg.run.out_dir)
-                .map_err(TrainError::io(&self.cfg.run.out_dir))?;
+            std::fs::create_dir_all(&self.cfg.run.out_dir).map_err(TrainError::io(&self.cfg.run.out_dir))?;
             wog_nn::io::write_atomic(
                 &self.cfg.run.out_dir.join("config.resolved.toml"),
                 self.cfg.resolved_toml()?.as_bytes(),
