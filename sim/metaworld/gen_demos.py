@@ -8,10 +8,10 @@ For each task (default: the 10-task suite marked in tasks.toml) the scripted exp
 `metaworld.policies` runs on the MT1 layouts of --seed (default 0, the training layouts; the
 evaluation layouts are seed 1 and are never used here). Only successful episodes are kept; an
 episode succeeds at the first step with info["success"] (or fails at the 500-step cap), and its recording
-goes on for --hold more expert steps (default 30; 0 ends it at the success step). Without those frames a
-policy never sees the states around the goal that it reaches a little short or a little late: a
-privileged-state MLP on 20 reach demos succeeded on 0/20 held-out layouts when the demos ended at
-success and on 20/20 with 30 held frames (RESULTS.md, issue 12). If the
+goes on for --hold more expert steps (default 0: it ends at the success step). Held frames show a policy the
+states around the goal that it reaches a little short or late: a privileged-state MLP (state_oracle.py) on 20
+demos per task went from 87.9 to 98.6 % on held-out layouts with 30 of them (reach 35 → 100 %); the RGB policies
+at 3000 steps did worse with them (vanilla 56 → 46 %, RESULTS.md, issue 12), so the default stays 0. If the
 50 layouts of --seed yield fewer than --episodes successes (door-open's expert fails a few),
 layouts are drawn from further seeds --seed + 1000, + 2000, ... (never the eval seed) to fill up;
 which (seed, layout) every episode came from is recorded in expert_success.json.
@@ -171,7 +171,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=simlib.TRAIN_SEED, help="MT1 benchmark seed of the layouts (default 0)")
     ap.add_argument("--eval-seed", type=int, default=simlib.EVAL_SEED, help="never used for demos (default 1)")
     ap.add_argument("--max-attempts", type=int, default=200, help="give up on a task after this many episodes")
-    ap.add_argument("--hold", type=int, default=30, help="expert steps recorded after the first success (default 30)")
+    ap.add_argument("--hold", type=int, default=0, help="expert steps recorded after the first success (default 0)")
     ap.add_argument("--crf", type=int, default=23, help="h264 quality (LeRobot's default is 30; lower is better)")
     ap.add_argument("--gop", type=int, default=2, help="keyframe interval (LeRobot's default g=2: fast seeking)")
     ap.add_argument("--workers", type=int, default=1, help="tasks generated in parallel processes (default 1)")

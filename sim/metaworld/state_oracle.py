@@ -87,7 +87,7 @@ def gelu_grad(x):
 
 
 class Mlp:
-    """39 → 256 → 256 → 64 with GELU, trained by Adam on the mean squared error."""
+    """39 → 256 → 256 → 64 with GELU, trained by AdamW on the mean squared error."""
 
     def __init__(self, sizes, rng):
         # PyTorch's nn.Linear initialisation, U(±1/√fan_in) for weights and biases: with 20 goal positions to
@@ -178,7 +178,7 @@ def markdown(rows: list[dict], holds: list[int], args) -> str:
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     cell = {(r["task"], r["hold"]): r for r in rows}
     md = (f"Privileged-state MLP (`sim/metaworld/state_oracle.py`): {args.demos} expert demos per task (MT1 seed-0 "
-          f"layouts), {args.steps} Adam steps; success on {args.episodes} held-out seed-1 layouts per task, "
+          f"layouts), {args.steps} AdamW steps; success on {args.episodes} held-out seed-1 layouts per task, "
           "8 of 16 actions executed; [Wilson 95 %].\n\n| task | " +
           " | ".join(f"hold {h}: success % (frames, train MSE)" for h in holds) + " |\n|---|" + "---|" * len(holds) + "\n")
     for t in tasks:

@@ -19,7 +19,7 @@ av = pytest.importorskip("av")
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("ds") / "reach2"
-    rc = gen_demos.main(["--tasks", "reach-v3", "--episodes", "2", "--out", str(out), "--no-progress"])
+    rc = gen_demos.main(["--tasks", "reach-v3", "--episodes", "2", "--hold", "5", "--out", str(out), "--no-progress"])
     assert rc == 0
     return out
 
@@ -131,9 +131,9 @@ def test_expert_report(dataset):
 
 def test_episodes_record_the_hold_frames_after_success(dataset):
     r = json.loads((dataset / "expert_success.json").read_text())["tasks"]["reach-v3"]
-    assert r["hold"] == 30
+    assert r["hold"] == 5
     for e in r["episodes"]:
-        assert e["steps"] == e["success_step"] + 30, e
+        assert e["steps"] == e["success_step"] + 5, e
     # The first success is at success_step, not at the episode's end; hold=0 ends it there.
     env = simlib.EpisodeEnv("reach-v3")
     lay = simlib.layouts("reach-v3", simlib.TRAIN_SEED)[r["episodes"][0]["layout"]]
