@@ -89,9 +89,11 @@ impl TrainedPolicy {
     pub fn load(path: &Path, device: &str, dtype: &str) -> Result<Self> {
         let device = wog_nn::parse_device(device)?;
         let choice = wog_nn::autocast::resolve_dtype(dtype, device).map_err(|_| PolicyError::Dtype(dtype.into()))?;
+        // A measured choice is logged (a slow bf16 as a warning); an explicit f32 is not news.
         match choice.bf16_over_f32 {
             Some(r) if choice.kind == Kind::BFloat16 && r > 1.0 => tracing::warn!("{}", choice.reason),
-            _ => tracing::info!("{}", choice.reason),
+            Some(_) => tracing::info!("{}", choice.reason),
+            None => tracing::debug!("{}", choice.reason),
         }
         let compute = choice.kind;
         let (policy, ck) = load_model(path, device)?;
