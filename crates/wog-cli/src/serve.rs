@@ -42,6 +42,10 @@ pub struct ServeArgs {
     /// libtorch intra-op threads (default: OMP_NUM_THREADS, else every core but one).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Scale of the flow's initial noise (default: the checkpoint's `head.sample_noise`, 1 unless set): 0
+    /// integrates every chunk from the noise mean (deterministic), values in between lower the temperature.
+    #[arg(long)]
+    pub sample_noise: Option<f64>,
 }
 
 /// libtorch intra-op threads while serving: `OMP_NUM_THREADS` when set, else every core but one (left to the
@@ -59,8 +63,12 @@ pub fn run(a: ServeArgs) -> Result<()> {
         wog_nn::set_num_threads(n);
     }
     tracing::info!("libtorch intra-op threads: {}", wog_nn::get_num_threads());
-    let backend = TrainedPolicy::load(&a.checkpoint, &a.device, &a.dtype)
+    let mut backend = TrainedPolicy::load(&a.checkpoint, &a.device, &a.dtype)
         .with_context(|| format!("{}: cannot load the checkpoint", a.checkpoint.display()))?;
+    if let Some(scale) = a.sample_noise {
+        backend = backend.with_sample_noise(scale);
+        tracing::info!("initial noise scaled by {scale}");
+    }
     let meta = backend.metadata().clone();
     let cfg = ServeConfig {
         host: a.host.clone(),

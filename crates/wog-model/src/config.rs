@@ -192,6 +192,10 @@ pub struct HeadConfig {
     /// Actions per chunk (16).
     #[serde(default = "sixteen")]
     pub horizon: i64,
+    /// Consecutive actions per DiT token (ViT's patches, along time): the head runs over `horizon / action_patch`
+    /// tokens of `action_patch · action_dim` values, so its cost falls by that factor (1: one token a step).
+    #[serde(default = "one_i")]
+    pub action_patch: i64,
     pub hidden_size: i64,
     pub depth: i64,
     pub num_heads: i64,
@@ -200,6 +204,11 @@ pub struct HeadConfig {
     /// Euler steps at inference (10).
     #[serde(default = "ten")]
     pub sample_steps: usize,
+    /// Scale of the initial noise at inference (1: the flow's own N(0, I); 0: every chunk integrated from the
+    /// noise distribution's mean, deterministic; in between, a lower sampling temperature). Training is
+    /// unaffected.
+    #[serde(default = "one_f")]
+    pub sample_noise: f64,
     #[serde(default)]
     pub tau_sampling: TauSampling,
     /// CogACT's repeated diffusion steps: each training sample's chunk is noised at this many (τ, ε) draws
@@ -226,6 +235,10 @@ fn one_i() -> i64 {
     1
 }
 
+fn one_f() -> f64 {
+    1.0
+}
+
 fn ten() -> usize {
     10
 }
@@ -242,11 +255,13 @@ impl HeadConfig {
         Some(Self {
             action_dim,
             horizon: 16,
+            action_patch: 1,
             hidden_size,
             depth,
             num_heads,
             mlp_ratio: 4.0,
             sample_steps: 10,
+            sample_noise: 1.0,
             tau_sampling: TauSampling::Uniform,
             train_repeats: 1,
             state_dim: None,
@@ -291,7 +306,16 @@ fn four_i() -> i64 {
 impl PolicyConfig {
     /// Parses a TOML model preset; unknown keys are an error naming the key.
     pub fn from_toml(text: &str, origin: &str) -> crate::Result<Self> {
-        toml::from_str(text).map_err(|e| crate::PolicyError::Config(format!("{origin}: {}", e.message())))
+        let cfg: Self =
+            toml::from_str(text).map_err(|e| crate::PolicyError::Config(format!("{origin}: {}", e.message())))?;
+        let h = &cfg.head;
+        if h.action_patch < 1 || h.horizon % h.action_patch != 0 {
+            return Err(crate::PolicyError::Config(format!(
+                "{origin}: head.action_patch = {} must be at least 1 and divide head.horizon = {}",
+                h.action_patch, h.horizon
+            )));
+        }
+        Ok(cfg)
     }
 
     pub fn from_file(path: &std::path::Path) -> crate::Result<Self> {

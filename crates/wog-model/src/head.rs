@@ -102,7 +102,7 @@ pub struct DitHead {
     /// state_dim -> hidden, when the head takes a state input.
     state_embedder: Option<Linear>,
     c_embedder: Linear,
-    /// [horizon, hidden]
+    /// [horizon / action_patch, hidden]
     positional_embedding: Tensor,
     /// [1 (+1 with a state input) + max condition tokens, hidden]: position/type of each condition token
     /// (z first, then the state, then O^c).
@@ -120,34 +120,40 @@ impl DitHead {
         let init = Init::Randn { mean: 0.0, stdev: 0.02 };
         Self {
             cfg: cfg.clone(),
-            x_embedder: Linear::new(&vs / "x_embedder", cfg.action_dim, h, true),
+            x_embedder: Linear::new(&vs / "x_embedder", cfg.action_dim * cfg.action_patch, h, true),
             t_embedder: TimestepEmbedder::new(&vs / "t_embedder", h),
             z_embedder: Linear::new(&vs / "z_embedder", z_dim, h, true),
             state_embedder: cfg.state_dim.map(|d| Linear::new(&vs / "state_embedder", d, h, true)),
             c_embedder: Linear::new(&vs / "c_embedder", c_dim, h, true),
-            positional_embedding: vs.var("positional_embedding", &[cfg.horizon, h], init),
+            positional_embedding: vs.var("positional_embedding", &[Self::tokens(cfg), h], init),
             cond_embedding: vs.var("cond_embedding", &[Self::fixed_tokens(cfg) + max_cond_tokens, h], init),
             blocks: (0..cfg.depth)
                 .map(|i| DitBlock::new(&vs / "blocks" / i, h, cfg.num_heads, cfg.mlp_ratio))
                 .collect(),
             final_norm: LayerNorm::no_affine(h, 1e-6, vs.device()),
             final_ada_ln: Linear::zeros(&vs / "final_layer" / "adaLN_modulation" / "1", h, 2 * h, true),
-            final_linear: Linear::zeros(&vs / "final_layer" / "linear", h, cfg.action_dim, true),
+            final_linear: Linear::zeros(&vs / "final_layer" / "linear", h, cfg.action_dim * cfg.action_patch, true),
         }
     }
 
     /// Analytic parameter count (checked against the allocated count in tests).
     pub fn num_params(cfg: &HeadConfig, z_dim: i64, c_dim: i64, max_cond_tokens: i64) -> u64 {
         let h = cfg.hidden_size;
-        Linear::num_params(cfg.action_dim, h, true)
+        let step = cfg.action_dim * cfg.action_patch;
+        Linear::num_params(step, h, true)
             + TimestepEmbedder::num_params(h)
             + Linear::num_params(z_dim, h, true)
             + cfg.state_dim.map_or(0, |d| Linear::num_params(d, h, true))
             + Linear::num_params(c_dim, h, true)
-            + (cfg.horizon * h + (Self::fixed_tokens(cfg) + max_cond_tokens) * h) as u64
+            + (Self::tokens(cfg) * h + (Self::fixed_tokens(cfg) + max_cond_tokens) * h) as u64
             + cfg.depth as u64 * DitBlock::num_params(h, cfg.mlp_ratio)
             + Linear::num_params(h, 2 * h, true)
-            + Linear::num_params(h, cfg.action_dim, true)
+            + Linear::num_params(h, step, true)
+    }
+
+    /// Action tokens of the DiT: one per `action_patch` steps of the chunk.
+    fn tokens(cfg: &HeadConfig) -> i64 {
+        cfg.horizon / cfg.action_patch.max(1)
     }
 
     /// Condition slots before O^c: z and the state token (the embedding table keeps a slot for z even when
@@ -181,12 +187,16 @@ impl DitHead {
     /// Velocity prediction. x_tau [b, horizon, action_dim], tau [b], cond [b, m, hidden] -> [b, horizon, action_dim]
     pub fn velocity(&self, x_tau: &Tensor, tau: &Tensor, cond: &Tensor) -> Tensor {
         let t = self.t_embedder.forward(tau).to_kind(x_tau.kind());
-        let mut x = self.x_embedder.forward(x_tau) + self.positional_embedding.unsqueeze(0).to_kind(x_tau.kind());
+        let (b, n, d) = x_tau.size3().expect("x_tau [b, horizon, action_dim]");
+        let p = self.cfg.action_patch.max(1);
+        // [b, horizon, d] -> [b, horizon / p, p·d]: p consecutive steps per token.
+        let patches = x_tau.reshape([b, n / p, p * d]);
+        let mut x = self.x_embedder.forward(&patches) + self.positional_embedding.unsqueeze(0).to_kind(x_tau.kind());
         for b in &self.blocks {
             x = b.forward(&x, cond, &t);
         }
         let m = self.final_ada_ln.forward(&t.silu()).chunk(2, -1);
-        self.final_linear.forward(&modulate(&self.final_norm.forward(&x), &m[0], &m[1]))
+        self.final_linear.forward(&modulate(&self.final_norm.forward(&x), &m[0], &m[1])).reshape([b, n, d])
     }
 
     /// Rectified-flow loss. actions [b, horizon, action_dim] (normalised), cond [b, m, hidden],

@@ -310,7 +310,10 @@ impl Policy {
     pub fn act_batch(&self, images: &Tensor, state: Option<&Tensor>, instructions: &[String]) -> Result<Tensor> {
         let _guard = wog_nn::no_grad_guard();
         let cond = self.act_conditions(images, state, instructions)?;
-        Ok(self.head.sample(&cond, self.cfg.head.sample_steps))
+        let b = cond.size()[0];
+        let noise = Tensor::randn([b, self.cfg.head.horizon, self.cfg.head.action_dim], (Kind::Float, cond.device()))
+            * self.cfg.head.sample_noise;
+        Ok(self.head.sample_from(&cond, &noise, self.cfg.head.sample_steps))
     }
 
     /// [`Policy::act`] with the initial noise drawn from `seed` (see [`Policy::action_noise`]): the same image,
@@ -337,7 +340,8 @@ impl Policy {
         if seeds.len() as i64 != b {
             return Err(PolicyError::Input(format!("seeds: got {}, expected one per image ({b})", seeds.len())));
         }
-        let noise = Tensor::stack(&seeds.iter().map(|&s| self.action_noise(s)).collect::<Vec<_>>(), 0);
+        let noise = Tensor::stack(&seeds.iter().map(|&s| self.action_noise(s)).collect::<Vec<_>>(), 0)
+            * self.cfg.head.sample_noise;
         Ok(self.head.sample_from(&cond, &noise, self.cfg.head.sample_steps))
     }
 

@@ -1,5 +1,5 @@
 //! The DiT head must use its condition tokens: with z = one-hot(direction), the flow loss of a
-//! 4-direction action chunk falls far below the loss of the unconditional marginal.
+//! 4-direction action chunk falls far below the loss of the unconditional marginal, one step a token or four.
 use wog_model::config::{HeadConfig, TauSampling};
 use wog_model::head::DitHead;
 mod common;
@@ -7,15 +7,26 @@ use wog_nn::{Device, Kind, Tensor, VarStore};
 
 #[test]
 fn the_head_follows_its_conditions() {
+    follows_conditions(1);
+}
+
+#[test]
+fn the_head_follows_its_conditions_with_four_steps_a_token() {
+    follows_conditions(4);
+}
+
+fn follows_conditions(action_patch: i64) {
     wog_nn::manual_seed(0);
     let cfg = HeadConfig {
         action_dim: 2,
         horizon: 16,
+        action_patch,
         hidden_size: 64,
         depth: 2,
         num_heads: 4,
         mlp_ratio: 4.0,
         sample_steps: 10,
+        sample_noise: 1.0,
         tau_sampling: TauSampling::Uniform,
         train_repeats: 1,
         state_dim: None,
@@ -40,6 +51,13 @@ fn the_head_follows_its_conditions() {
         }
     }
     let l = last.iter().sum::<f64>() / last.len() as f64;
-    eprintln!("conditioned flow loss after 400 steps: {l:.4}");
+    eprintln!("conditioned flow loss after 400 steps (action_patch {action_patch}): {l:.4}");
     assert!(l < 0.08, "the head ignores its condition: loss {l}");
+    // Integrated from the noise mean (sample_noise = 0), each condition's chunk lands on its own direction.
+    let z = Tensor::eye(4, (Kind::Float, Device::Cpu));
+    let cond = head.embed_conditions(&z, None, None);
+    let zero = Tensor::zeros([4, 16, 2], (Kind::Float, Device::Cpu));
+    let chunk = wog_nn::no_grad(|| head.sample_from(&cond, &zero, 10)).mean_dim(1, false, Kind::Float);
+    let err = f64::try_from((chunk - &dirs).abs().max()).unwrap();
+    assert!(err < 0.2, "chunks from the noise mean miss their directions by {err}");
 }

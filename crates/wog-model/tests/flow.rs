@@ -17,11 +17,13 @@ fn rectified_flow_learns_a_gaussian_mixture() {
     let cfg = HeadConfig {
         action_dim: 2,
         horizon: 1,
+        action_patch: 1,
         hidden_size: 64,
         depth: 2,
         num_heads: 4,
         mlp_ratio: 4.0,
         sample_steps: 50,
+        sample_noise: 1.0,
         tau_sampling: TauSampling::Uniform,
         train_repeats: 1,
         state_dim: None,

@@ -41,7 +41,26 @@ fn every_module_has_the_documented_shapes() {
 
 #[test]
 fn analytic_parameter_counts_match_the_allocated_ones() {
-    let cfg = tiny();
+    counts_match(tiny());
+    // A head over patches of 4 steps and with a state input (other embedder and output shapes).
+    let mut cfg = tiny();
+    cfg.head.action_patch = 4;
+    cfg.head.state_dim = Some(5);
+    counts_match(cfg);
+}
+
+#[test]
+fn an_action_patch_must_divide_the_horizon() {
+    let mut cfg = tiny();
+    cfg.head.action_patch = 3;
+    let text = toml::to_string(&cfg).unwrap();
+    let err = PolicyConfig::from_toml(&text, "x.toml").unwrap_err().to_string();
+    assert!(err.contains("action_patch = 3") && err.contains("horizon = 16"), "{err}");
+    cfg.head.action_patch = 4;
+    assert!(PolicyConfig::from_toml(&toml::to_string(&cfg).unwrap(), "x.toml").is_ok());
+}
+
+fn counts_match(cfg: PolicyConfig) {
     let p = Policy::new(&cfg, Device::Cpu, 0).unwrap();
     let counts = wog_model::policy::count_params(&cfg).unwrap();
     let allocated = |prefix: &str| wog_nn::params::count_where(&p.vs, |n| n.starts_with(prefix));

@@ -90,3 +90,20 @@ fn seed_count_must_match_the_batch() {
     let e = p.act_batch_seeded(&images(2), None, &["a".into(), "b".into()], &[1]).unwrap_err().to_string();
     assert!(e.contains("seeds: got 1, expected one per image (2)"), "{e}");
 }
+
+#[test]
+fn zero_sample_noise_makes_the_seed_irrelevant_and_scales_in_between() {
+    let mut p = policy();
+    let img = images(1).get(0);
+    let a = p.act_seeded(&img, "push", 1).unwrap();
+    let b = p.act_seeded(&img, "push", 2).unwrap();
+    assert!(max_diff(&a, &b) > 1e-3, "seeds 1 and 2 gave the same chunk at full noise");
+    p.cfg.head.sample_noise = 0.0;
+    let a0 = p.act_seeded(&img, "push", 1).unwrap();
+    let b0 = p.act_seeded(&img, "push", 2).unwrap();
+    assert!(max_diff(&a0, &b0) <= TOL, "with sample_noise 0 the seed still changes the chunk");
+    // Half the noise lands between the deterministic chunk and the full-noise one of the same seed.
+    p.cfg.head.sample_noise = 0.5;
+    let h = p.act_seeded(&img, "push", 1).unwrap();
+    assert!(max_diff(&h, &a0) > 1e-4 && max_diff(&h, &a) > 1e-4, "sample_noise 0.5 equals an end point");
+}

@@ -121,6 +121,13 @@ impl TrainedPolicy {
         Self { compute: kind, ..self }
     }
 
+    /// Samples chunks with the initial noise scaled by `scale` (the head's `sample_noise`: 1 = as trained, 0 =
+    /// deterministic from the noise mean), overriding the checkpoint's value.
+    pub fn with_sample_noise(self, scale: f64) -> Self {
+        self.model().cfg.head.sample_noise = scale;
+        self
+    }
+
     /// What a server announces to its clients: model name, action shape, image size, state size.
     pub fn metadata(&self) -> &ServerMetadata {
         &self.meta

@@ -169,7 +169,7 @@ pub fn run(
             let noise = Tensor::stack(
                 &(start..start + len).map(|i| policy.action_noise(seed.wrapping_add(i as u64))).collect::<Vec<_>>(),
                 0,
-            );
+            ) * policy.cfg.head.sample_noise;
             samples.push(
                 policy.head.sample_from(&cond, &noise, policy.cfg.head.sample_steps).to_device(wog_nn::Device::Cpu),
             );
