@@ -54,11 +54,12 @@ def forward_flops(cfg: dict) -> dict[str, float]:
     seq = p + instruction_tokens(tok) + 1
     out = {"projector": 2 * p * (DINO_DIM * h + h * h)}
     out["lm"] = lm["num_layers"] * (attn_layer(h, seq, seq, kv) + mlp(h, inner, seq, gated=True))
-    hd, t = head["hidden_size"], head.get("horizon", 16)
+    hd, patch = head["hidden_size"], head.get("action_patch", 1)
+    t = head.get("horizon", 16) / patch  # DiT tokens: one per `action_patch` steps
     r = head.get("train_repeats", 1)
     cond = 1 + (1 if head.get("state_dim") else 0)
     block = attn_layer(hd, t, t) + attn_layer(hd, t, cond) + mlp(hd, 4 * hd, t) + 2 * hd * 6 * hd
-    dit = head["depth"] * block + 2 * (256 * hd + hd * hd) + 2 * t * (head["action_dim"] * hd * 2)
+    dit = head["depth"] * block + 2 * (256 * hd + hd * hd) + 2 * t * (patch * head["action_dim"] * hd * 2)
     out["dit"] = r * dit
     out["dit_with_oc"] = r * (head["depth"] * (attn_layer(hd, t, t) + attn_layer(hd, t, cond + 16) + mlp(hd, 4 * hd, t)
                                                + 2 * hd * 6 * hd) + 2 * (256 * hd + hd * hd))

@@ -52,6 +52,12 @@ METAWORLD = [
 V1_SETS = ['model="configs/models/metaworld-cpu.toml"', "batch.size=32"]
 METAWORLD_V1 = [(label.replace("metaworld/", "metaworld-v1/"), parents,
                  init.replace("metaworld/", "metaworld-v1/") if init else None) for label, parents, init in METAWORLD]
+# Issue 12, fourth session: the fast preset as it was before its DiT took 4 steps a token and its LM 2 layers
+# (`metaworld-f1/*` rows), in the same run as the current one.
+F1_PATCH = {"head": {"action_patch": 1}, "vlm": {"lm": {"num_layers": 4}}}
+F1_SETS = ["model_patch.head.action_patch=1", "model_patch.vlm.lm.num_layers=4"]
+METAWORLD_F1 = [(label.replace("metaworld/", "metaworld-f1/"), parents,
+                 init.replace("metaworld/", "metaworld-f1/") if init else None) for label, parents, init in METAWORLD]
 MIXTURES = ["oxe_wog", "oxe_wog_human", "oxe_wog_human_annotated", "oxe_wog_human_va"]
 
 
@@ -90,6 +96,8 @@ def run_one(args, work: Path, label: str, parents, init: Path | None, dtype: str
         sets.append(f"batch.size={args.batch}")
     if label.startswith("metaworld-v1/"):
         sets += V1_SETS
+    if label.startswith("metaworld-f1/"):
+        sets += F1_SETS
     if init is not None:
         sets.append(f'run.init_from="{init}"')
     if label.startswith("human/"):
@@ -152,7 +160,11 @@ def model_flops(label: str) -> float | None:
     import flops
 
     model = "metaworld-cpu.toml" if label.startswith("metaworld-v1/") else "metaworld-fast.toml"
-    return flops.train_flops(flops.load(str(REPO / "configs" / "models" / model)), label.split("/", 1)[1])
+    cfg = flops.load(str(REPO / "configs" / "models" / model))
+    if label.startswith("metaworld-f1/"):
+        cfg["head"].update(F1_PATCH["head"])
+        cfg["vlm"]["lm"].update(F1_PATCH["vlm"]["lm"])
+    return flops.train_flops(cfg, label.split("/", 1)[1])
 
 
 def main():
@@ -177,7 +189,7 @@ def main():
     results = []
     for dtype in args.dtypes.split(","):
         runs = {}
-        for label, parents, init in PRESETS + (METAWORLD_V1 + METAWORLD if args.metaworld else []):
+        for label, parents, init in PRESETS + (METAWORLD_V1 + METAWORLD_F1 + METAWORLD if args.metaworld else []):
             if only and label not in only:
                 continue
             init_dir = runs.get(init) if init else None
@@ -192,7 +204,8 @@ def main():
         f"`python3 bench/train_presets.py --steps {args.steps} --warmup {args.warmup} --batch {args.batch} "
         f"--threads {args.threads}" + (f" --metaworld {args.metaworld}" if args.metaworld else "")
         + f"` (tiny model at 32 px and batch {args.batch}; `metaworld/*` rows: the fast Meta-World preset "
-        f"(metaworld-fast.toml), `metaworld-v1/*` the earlier one (metaworld-cpu.toml), 128 px, DINOv2-S features from "
+        f"(metaworld-fast.toml), `metaworld-f1/*` it before its DiT took 4 steps a token and its LM 2 layers, "
+        f"`metaworld-v1/*` the earlier one (metaworld-cpu.toml), 128 px, DINOv2-S features from "
         f"the cache, batch 32; medians of steps {args.warmup + 1}-{args.steps}; "
         "one fresh `wog train` process per row)\n\n"
         "| preset | dtype | samples/s | step (ms) | data (ms) | forward (ms) | backward (ms) | optimizer (ms) | peak RSS (MiB) |\n"
@@ -215,7 +228,7 @@ def main():
             achieved = f * r["samples_per_s"] / 1e9
             pk = peak["float32" if r["dtype"] == "f32" else "bfloat16"]
             base = next((b for b in mw if b["dtype"] == r["dtype"]
-                         and b["preset"] == r["preset"].replace("metaworld/", "metaworld-v1/")), None)
+                         and b["preset"] == "metaworld-v1/" + r["preset"].split("/", 1)[1]), None)
             ratio = f"{r['samples_per_s'] / base['samples_per_s']:.2f}x" if base and base is not r else "-"
             body += (f"| {r['preset']} | {r['dtype']} | {f / 1e6:.0f} | {achieved:.1f} | {100 * achieved / pk:.0f} % | "
                      f"{ratio} |\n")

@@ -104,6 +104,8 @@ def evaluate(wog: str, ckpt: Path | None, out: Path, args) -> dict:
         port = free_port()
         slog = open(out.parent / f"{out.name}.serve.log", "w")
         threads = ["--threads", str(args.threads)] if getattr(args, "threads", 0) else []
+        if getattr(args, "sample_noise", None) is not None:
+            threads += ["--sample-noise", str(args.sample_noise)]
         server = subprocess.Popen([wog, "serve", "--checkpoint", str(ckpt), "--port", str(port), *threads], cwd=ROOT,
                                   stdout=slog, stderr=subprocess.STDOUT)
         try:
@@ -334,9 +336,10 @@ def main() -> None:
     ap.add_argument("--tasks", default="reach-v3,push-v3,pick-place-v3,door-open-v3,drawer-open-v3,drawer-close-v3,"
                     "button-press-topdown-v3,button-press-v3,window-open-v3,window-close-v3")
     ap.add_argument("--seeds", default="0,1,2")
-    # 3000 at batch 32 (~7 epochs of 10 x 20 demos): where the held-out flow loss of vanilla flattens (issue 12,
-    # results/metaworld-learning-curves/); on the fast preset ~5 min per variant on 2 cores.
-    ap.add_argument("--steps", type=int, default=3000, help="optimizer steps per variant (WoG: half per stage)")
+    # 6000 at batch 32: the wall time 3000 steps took before the fast preset's DiT took 4 actions a token and its LM
+    # 2 layers (~1.6x the samples/s); 3000 was where vanilla's held-out flow loss flattened on that preset
+    # (results/metaworld-learning-curves/), and twice the steps on the faster one gave the same success (RESULTS.md).
+    ap.add_argument("--steps", type=int, default=6000, help="optimizer steps per variant (WoG: half per stage)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--eval-episodes", type=int, default=10)
     ap.add_argument("--shifts", default="none,lighting,table,camera")
@@ -349,6 +352,8 @@ def main() -> None:
     ap.add_argument("--parallel", type=int, default=2,
                     help="trainings / evaluations run at once, each on --threads libtorch threads (2 x 1 thread "
                     "trains ~1.4x more samples per second than 1 x 2 threads on 2 cores)")
+    ap.add_argument("--sample-noise", type=float, default=None,
+                    help="scale of the flow's initial noise when serving (default: the checkpoint's, 1; 0 = deterministic)")
     ap.add_argument("--threads", type=int, default=1, help="libtorch threads per training run and per server")
     args = ap.parse_args()
     wog = args.wog or str(Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "debug" / "wog")
