@@ -69,3 +69,32 @@ def paired_difference(a: list[np.ndarray], b: list[np.ndarray], n_boot: int = N_
     lo, hi = np.percentile(d, [2.5, 97.5])
     point = xa.mean(axis=2).mean() - xb.mean(axis=2).mean()
     return 100 * float(point), 100 * float(lo), 100 * float(hi)
+
+
+def main() -> None:
+    """`stats.py A.json B.json [...]`: each eval.py results.json's suite average with its interval, and every
+    policy after the first against the first, paired on the layouts (one training seed each; the same layouts)."""
+    import argparse
+    import json
+    from pathlib import Path
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("results", nargs="+", type=Path, help="eval.py results.json files (the first is the reference)")
+    ap.add_argument("--cond", default="none", help="visual condition to compare (default: none)")
+    args = ap.parse_args()
+    res = [json.loads(p.read_text()) for p in args.results]
+    tasks = list(res[0]["conditions"][args.cond]["tasks"])
+    runs = [outcomes(r, args.cond, tasks) for r in res]
+    for p, x in zip(args.results, runs):
+        if x is None:
+            raise SystemExit(f"error: {p}: no per-episode outcomes for condition {args.cond!r} of tasks {tasks}")
+    print(f"{'results':<60} {'avg [95 %]':>22} {'vs first, paired':>24}   per task")
+    for i, (p, x) in enumerate(zip(args.results, runs)):
+        m, lo, hi = suite_interval([x])
+        diff = "" if i == 0 else "{:+.1f} [{:+.1f}, {:+.1f}]".format(*paired_difference([x], [runs[0]]))
+        cells = " ".join(f"{100 * v:.0f}" for v in x.mean(axis=1))
+        print(f"{str(p):<60} {f'{m:.1f} [{lo:.1f}, {hi:.1f}]':>22} {diff:>24}   {cells}")
+
+
+if __name__ == "__main__":
+    main()
