@@ -103,10 +103,10 @@ def evaluate(wog: str, ckpt: Path | None, out: Path, args) -> dict:
     else:
         port = free_port()
         slog = open(out.parent / f"{out.name}.serve.log", "w")
-        threads = ["--threads", str(args.threads)] if getattr(args, "threads", 0) else []
+        serve_args = ["--threads", str(args.threads)] if getattr(args, "threads", 0) else []
         if getattr(args, "sample_noise", None) is not None:
-            threads += ["--sample-noise", str(args.sample_noise)]
-        server = subprocess.Popen([wog, "serve", "--checkpoint", str(ckpt), "--port", str(port), *threads], cwd=ROOT,
+            serve_args += ["--sample-noise", str(args.sample_noise)]
+        server = subprocess.Popen([wog, "serve", "--checkpoint", str(ckpt), "--port", str(port), *serve_args], cwd=ROOT,
                                   stdout=slog, stderr=subprocess.STDOUT)
         try:
             run(cmd + ["--port", str(port)], out.parent / f"{out.name}.eval.log", env=env)

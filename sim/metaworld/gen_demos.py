@@ -10,7 +10,7 @@ evaluation layouts are seed 1 and are never used here). Only successful episodes
 episode succeeds at the first step with info["success"] (or fails at the 500-step cap), and its recording
 goes on for --hold more expert steps (default 0: it ends at the success step). Held frames show a policy the
 states around the goal that it reaches a little short or late: a privileged-state MLP (state_oracle.py) on 20
-demos per task went from 87.9 to 98.6 % on held-out layouts with 30 of them (reach 35 → 100 %); the RGB policies
+demos per task went from 86.0 to 99.0 % on held-out layouts with 30 of them (reach 35 → 100 %); the RGB policies
 at 3000 steps did worse with them (vanilla 56 → 46 %, RESULTS.md, issue 12), so the default stays 0. If the
 50 layouts of --seed yield fewer than --episodes successes (door-open's expert fails a few),
 layouts are drawn from further seeds --seed + 1000, + 2000, ... (never the eval seed) to fill up;

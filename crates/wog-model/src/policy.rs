@@ -340,9 +340,13 @@ impl Policy {
         if seeds.len() as i64 != b {
             return Err(PolicyError::Input(format!("seeds: got {}, expected one per image ({b})", seeds.len())));
         }
-        let noise = Tensor::stack(&seeds.iter().map(|&s| self.action_noise(s)).collect::<Vec<_>>(), 0)
-            * self.cfg.head.sample_noise;
-        Ok(self.head.sample_from(&cond, &noise, self.cfg.head.sample_steps))
+        Ok(self.head.sample_from(&cond, &self.chunk_noise(seeds), self.cfg.head.sample_steps))
+    }
+
+    /// The initial noise the sampler starts from for one chunk per seed: [`Policy::action_noise`] of each seed,
+    /// scaled by `head.sample_noise`. -> [seeds, horizon, action_dim] f32 on the CPU.
+    pub fn chunk_noise(&self, seeds: &[u64]) -> Tensor {
+        Tensor::stack(&seeds.iter().map(|&s| self.action_noise(s)).collect::<Vec<_>>(), 0) * self.cfg.head.sample_noise
     }
 
     /// The initial noise of a seeded chunk: [horizon, action_dim] f32 standard normals (Box–Muller over a

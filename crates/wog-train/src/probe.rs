@@ -166,10 +166,8 @@ pub fn run(
                     .to_device(device)
             });
             let cond = policy.head.embed_conditions(&out.z, state.as_ref(), None);
-            let noise = Tensor::stack(
-                &(start..start + len).map(|i| policy.action_noise(seed.wrapping_add(i as u64))).collect::<Vec<_>>(),
-                0,
-            ) * policy.cfg.head.sample_noise;
+            let seeds: Vec<u64> = (start..start + len).map(|i| seed.wrapping_add(i as u64)).collect();
+            let noise = policy.chunk_noise(&seeds);
             samples.push(
                 policy.head.sample_from(&cond, &noise, policy.cfg.head.sample_steps).to_device(wog_nn::Device::Cpu),
             );
