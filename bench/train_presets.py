@@ -54,8 +54,8 @@ METAWORLD_V1 = [(label.replace("metaworld/", "metaworld-v1/"), parents,
                  init.replace("metaworld/", "metaworld-v1/") if init else None) for label, parents, init in METAWORLD]
 # Issue 12, fourth session: the fast preset as it was before its DiT took 4 steps a token and its LM 2 layers
 # (`metaworld-f1/*` rows), in the same run as the current one.
-F1_PATCH = {"head": {"action_patch": 1}, "vlm": {"lm": {"num_layers": 4}}}
-F1_SETS = ["model_patch.head.action_patch=1", "model_patch.vlm.lm.num_layers=4"]
+F1_PATCH = {"head.action_patch": 1, "vlm.lm.num_layers": 4}
+F1_SETS = [f"model_patch.{key}={value}" for key, value in F1_PATCH.items()]
 METAWORLD_F1 = [(label.replace("metaworld/", "metaworld-f1/"), parents,
                  init.replace("metaworld/", "metaworld-f1/") if init else None) for label, parents, init in METAWORLD]
 MIXTURES = ["oxe_wog", "oxe_wog_human", "oxe_wog_human_annotated", "oxe_wog_human_va"]
@@ -162,8 +162,12 @@ def model_flops(label: str) -> float | None:
     model = "metaworld-cpu.toml" if label.startswith("metaworld-v1/") else "metaworld-fast.toml"
     cfg = flops.load(str(REPO / "configs" / "models" / model))
     if label.startswith("metaworld-f1/"):
-        cfg["head"].update(F1_PATCH["head"])
-        cfg["vlm"]["lm"].update(F1_PATCH["vlm"]["lm"])
+        for key, value in F1_PATCH.items():
+            *path, leaf = key.split(".")
+            table = cfg
+            for k in path:
+                table = table[k]
+            table[leaf] = value
     return flops.train_flops(cfg, label.split("/", 1)[1])
 
 
