@@ -322,8 +322,11 @@ def bar_chart(summary: dict, tasks: list[str], conditions: list[str], path: Path
         ax.set_xticks(x, cols, rotation=30, ha="right")
         ax.set_ylim(0, 105)
         ax.set_ylabel("success %")
-        ax.set_title(f"Meta-World, held-out layouts: {cond}")
-        ax.legend(fontsize=8, ncol=len(names))
+        ax.set_xlabel("task (avg = mean over tasks; whiskers: std over training seeds)")
+        shift = "no visual shift" if cond == "none" else f"{cond} shift"
+        ax.set_title(f"Meta-World success on held-out layouts, {shift}")
+        # Outside the axes: inside, the legend covered the bars of the tasks every policy solves.
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
