@@ -82,6 +82,43 @@ impl DitBlock {
             + Linear::num_params(h, 6 * h, true)
     }
 
+    /// The block's adaLN modulations for a batch of timestep embeddings t [s, h] (row i = step i), as
+    /// [1, 1, h] tensors per step, ready to broadcast over a batch: (shift1, scale1 + 1, gate1, shift2,
+    /// scale2 + 1, gate2).
+    fn step_modulations(&self, t: &Tensor) -> Vec<[Tensor; 6]> {
+        let m = self.ada_ln.forward(&t.silu()).unsqueeze(1).chunk(6, -1);
+        (0..t.size()[0])
+            .map(|i| {
+                let r = |j: usize| m[j].narrow(0, i, 1);
+                [r(0), r(1) + 1.0, r(2), r(3), r(4) + 1.0, r(5)]
+            })
+            .collect()
+    }
+
+    /// What cross-attention to fixed conditions gives at every step: with one condition token its output does
+    /// not depend on the queries (softmax over one key is 1); otherwise the keys and values, projected once.
+    fn cross_cache(&self, cond: &Tensor) -> CrossCache {
+        let (k, v) = self.cross_attn.project_kv(cond);
+        if cond.size()[1] == 1 {
+            CrossCache::Constant(self.cross_attn.single_token_output(&v))
+        } else {
+            CrossCache::KeysValues(k, v)
+        }
+    }
+
+    /// [`DitBlock::forward`] with the modulations of one step and the conditions' cache precomputed.
+    /// x [b, n, h] -> [b, n, h]
+    fn forward_planned(&self, x: &Tensor, m: &[Tensor; 6], cross: &CrossCache) -> Tensor {
+        let y = self.norm1.forward(x) * &m[1] + &m[0];
+        let x = x + &m[2] * self.attn.forward_self(&y, None);
+        let x = match cross {
+            CrossCache::Constant(c) => x + c,
+            CrossCache::KeysValues(k, v) => &x + self.cross_attn.forward_cross_kv(&self.norm2.forward(&x), k, v, None),
+        };
+        let y = self.norm3.forward(&x) * &m[4] + &m[3];
+        &x + &m[5] * self.mlp.forward(&y)
+    }
+
     /// x [b, n, h], cond [b, m, h], t [b, h] -> [b, n, h]
     fn forward(&self, x: &Tensor, cond: &Tensor, t: &Tensor) -> Tensor {
         let m = self.ada_ln.forward(&t.silu()).chunk(6, -1);
@@ -89,6 +126,40 @@ impl DitBlock {
         let x = x + g1.unsqueeze(1) * self.attn.forward_self(&modulate(&self.norm1.forward(x), sh1, sc1), None);
         let x = &x + self.cross_attn.forward_cross(&self.norm2.forward(&x), cond, None);
         &x + g2.unsqueeze(1) * self.mlp.forward(&modulate(&self.norm3.forward(&x), sh2, sc2))
+    }
+}
+
+/// A block's cross-attention to the fixed conditions of one chunk.
+#[derive(Debug)]
+enum CrossCache {
+    /// [b, 1, h]: the output itself (one condition token).
+    Constant(Tensor),
+    /// k/v [b, heads, m, hd].
+    KeysValues(Tensor, Tensor),
+}
+
+/// Everything of one chunk's Euler integration that does not depend on the sample being integrated: the
+/// timestep embedding and adaLN modulations of every step (the τ grid is the same for every chunk), each
+/// block's cross-attention to the conditions, and the positional embedding in the compute dtype. Built by
+/// [`DitHead::plan`]; [`DitHead::plan_step`] then runs one Euler step. The same arithmetic as
+/// [`DitHead::velocity`] per step, computed once per chunk instead of once per step.
+#[derive(Debug)]
+pub struct SamplePlan {
+    steps: usize,
+    /// The compute dtype (the conditions').
+    kind: Kind,
+    /// [step][block] modulations.
+    mods: Vec<Vec<[Tensor; 6]>>,
+    /// [step]: the final layer's (shift, scale + 1), each [1, 1, h].
+    final_mods: Vec<[Tensor; 2]>,
+    cross: Vec<CrossCache>,
+    /// [1, tokens, h]
+    positions: Tensor,
+}
+
+impl SamplePlan {
+    pub fn steps(&self) -> usize {
+        self.steps
     }
 }
 
@@ -243,16 +314,53 @@ impl DitHead {
     /// Euler sampler from the given initial noise (τ = 0) to actions (τ = 1); deterministic: row i of the result
     /// depends only on row i of `cond` and of `noise`. cond [b, m, hidden], noise [b, horizon, action_dim] (any
     /// float kind, moved to cond's device) -> [b, horizon, action_dim] f32.
+    ///
+    /// Integrates with a [`SamplePlan`]: the velocity of [`DitHead::velocity`] at τ = i / steps, with what does
+    /// not depend on x computed once.
     pub fn sample_from(&self, cond: &Tensor, noise: &Tensor, steps: usize) -> Tensor {
-        let b = cond.size()[0];
-        let steps = steps.max(1);
+        let plan = self.plan(cond, steps);
         let mut x = noise.to_device(cond.device()).to_kind(Kind::Float);
-        let dt = 1.0 / steps as f64;
-        for i in 0..steps {
-            let tau = Tensor::full([b], i as f64 * dt, (Kind::Float, cond.device()));
-            let v = self.velocity(&x.to_kind(cond.kind()), &tau, cond).to_kind(Kind::Float);
-            x = x + v * dt;
+        for i in 0..plan.steps {
+            x = self.plan_step(&plan, &x, i);
         }
         x
+    }
+
+    /// The chunk-constant part of [`DitHead::sample_from`] for conditions cond [b, m, hidden] and `steps`
+    /// Euler steps (at least 1).
+    pub fn plan(&self, cond: &Tensor, steps: usize) -> SamplePlan {
+        let steps = steps.max(1);
+        let kind = cond.kind();
+        let dt = 1.0 / steps as f64;
+        let taus: Vec<f32> = (0..steps).map(|i| (i as f64 * dt) as f32).collect();
+        let t = self.t_embedder.forward(&Tensor::from_slice(&taus).to_device(cond.device())).to_kind(kind);
+        let per_block: Vec<Vec<[Tensor; 6]>> = self.blocks.iter().map(|b| b.step_modulations(&t)).collect();
+        let mods = (0..steps)
+            .map(|i| per_block.iter().map(|b| std::array::from_fn(|j| b[i][j].shallow_clone())).collect())
+            .collect();
+        let fm = self.final_ada_ln.forward(&t.silu()).unsqueeze(1).chunk(2, -1);
+        let final_mods = (0..steps).map(|i| [fm[0].narrow(0, i as i64, 1), fm[1].narrow(0, i as i64, 1) + 1.0]).collect();
+        SamplePlan {
+            steps,
+            kind,
+            mods,
+            final_mods,
+            cross: self.blocks.iter().map(|b| b.cross_cache(cond)).collect(),
+            positions: self.positional_embedding.unsqueeze(0).to_kind(kind),
+        }
+    }
+
+    /// Euler step `i` of a plan: x [b, horizon, action_dim] f32 at τ = i / steps -> x at τ = (i + 1) / steps.
+    pub fn plan_step(&self, plan: &SamplePlan, x: &Tensor, i: usize) -> Tensor {
+        let (b, n, d) = x.size3().expect("x [b, horizon, action_dim]");
+        let p = self.cfg.action_patch.max(1);
+        let patches = x.to_kind(plan.kind).reshape([b, n / p, p * d]);
+        let mut h = self.x_embedder.forward(&patches) + &plan.positions;
+        for (block, (m, cross)) in self.blocks.iter().zip(plan.mods[i].iter().zip(&plan.cross)) {
+            h = block.forward_planned(&h, m, cross);
+        }
+        let [shift, scale] = &plan.final_mods[i];
+        let v = self.final_linear.forward(&(self.final_norm.forward(&h) * scale + shift)).reshape([b, n, d]);
+        x + v.to_kind(Kind::Float) * (1.0 / plan.steps as f64)
     }
 }

@@ -142,6 +142,46 @@ impl Attention {
         let (q, k, v) = self.project(x, ctx);
         self.attend(&q, &k, &v, mask, false)
     }
+
+    /// The keys and values of a context, to reuse over several queries of the same context
+    /// ([`Attention::forward_cross_kv`]). `ctx`: [b, m, kv_dim] -> k/v [b, kv_heads, m, hd].
+    pub fn project_kv(&self, ctx: &Tensor) -> (Tensor, Tensor) {
+        let (b, m) = (ctx.size()[0], ctx.size()[1]);
+        let hd = self.cfg.head_dim;
+        let kv_out = self.cfg.num_kv_heads * hd;
+        let (k, v) = match &self.proj {
+            Proj::Fused(qkv) => {
+                let y = qkv.forward(ctx);
+                let q_out = self.cfg.num_heads * hd;
+                (y.narrow(-1, q_out, kv_out), y.narrow(-1, q_out + kv_out, kv_out))
+            }
+            Proj::Separate { k, v, .. } => (k.forward(ctx), v.forward(ctx)),
+        };
+        let heads = |t: Tensor| t.view([b, m, self.cfg.num_kv_heads, hd]).transpose(1, 2);
+        (heads(k), heads(v))
+    }
+
+    /// Cross-attention to keys/values from [`Attention::project_kv`]. `x`: [b, n, dim] -> [b, n, dim].
+    pub fn forward_cross_kv(&self, x: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Tensor {
+        let (b, n) = (x.size()[0], x.size()[1]);
+        let hd = self.cfg.head_dim;
+        let q = match &self.proj {
+            Proj::Fused(qkv) => qkv.forward(x).narrow(-1, 0, self.cfg.num_heads * hd),
+            Proj::Separate { q, .. } => q.forward(x),
+        };
+        let q = q.view([b, n, self.cfg.num_heads, hd]).transpose(1, 2);
+        self.attend(&q, k, v, mask, false)
+    }
+
+    /// The output of attending to a single key/value token, whatever the queries: softmax over one key is
+    /// exactly 1, so the result is the output projection of that value. `v` [b, kv_heads, 1, hd] (from
+    /// [`Attention::project_kv`]) -> [b, 1, dim].
+    pub fn single_token_output(&self, v: &Tensor) -> Tensor {
+        let b = v.size()[0];
+        let rep = self.cfg.num_heads / self.cfg.num_kv_heads;
+        let v = if rep > 1 { v.repeat_interleave_self_int(rep, 1, None) } else { v.shallow_clone() };
+        self.o.forward(&v.transpose(1, 2).reshape([b, 1, self.cfg.num_heads * self.cfg.head_dim]))
+    }
 }
 
 /// Rotary position embedding tables (Llama, "rotate_half" convention of HF).
