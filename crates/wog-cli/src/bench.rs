@@ -15,6 +15,46 @@ pub struct BenchArgs<'a> {
     pub out: Option<&'a Path>,
     /// Comma list of f32, bf16, auto (auto: f32, and bf16 too where this machine's bf16 matmul is faster).
     pub dtypes: &'a str,
+    /// Time one chunk's parts instead (`--steps` calls each), and write them as JSON here when given.
+    pub breakdown: bool,
+    pub json: Option<&'a Path>,
+    /// With `breakdown`: time this trained checkpoint instead of the preset's random weights.
+    pub checkpoint: Option<&'a Path>,
+}
+
+/// `wog bench --breakdown`: a table of one batch-1 chunk's parts per dtype (and the JSON `{dtype: {part: ms}}`).
+fn breakdown(a: &BenchArgs, cfg: &PolicyConfig, dts: &[&str]) -> Result<()> {
+    let mut cols = Vec::new();
+    for d in dts {
+        let kind = if *d == "bf16" { Kind::BFloat16 } else { Kind::Float };
+        let policy = match a.checkpoint {
+            Some(ck) => wog_policy::trained::load_model(ck, wog_nn::Device::Cpu)?.0,
+            None => wog_model::Policy::new(cfg, wog_nn::Device::Cpu, 0)?,
+        };
+        cols.push(wog_train::bench::chunk_breakdown(policy, a.steps, kind)?);
+    }
+    let mut md = format!(
+        "\n### `{}`: one chunk at batch 1, by part (median of {} calls, {} threads)\n\n| part |{}\n|---|{}\n",
+        a.model.display(),
+        a.steps,
+        wog_nn::get_num_threads(),
+        dts.iter().map(|d| format!(" {d} (ms) |")).collect::<String>(),
+        "---|".repeat(dts.len())
+    );
+    for (i, (name, _)) in cols[0].iter().enumerate() {
+        md += &format!("| {name} |{}\n", cols.iter().map(|c| format!(" {:.3} |", c[i].1)).collect::<String>());
+    }
+    println!("{md}");
+    if let Some(path) = a.json {
+        let obj: serde_json::Map<String, serde_json::Value> = dts
+            .iter()
+            .zip(&cols)
+            .map(|(d, c)| (d.to_string(), c.iter().map(|(n, v)| (n.clone(), serde_json::json!(v))).collect()))
+            .collect();
+        let doc = serde_json::json!({"threads": wog_nn::get_num_threads(), "calls": a.steps, "parts": obj});
+        std::fs::write(path, serde_json::to_string_pretty(&doc)?).with_context(|| path.display().to_string())?;
+    }
+    Ok(())
 }
 
 /// The dtypes `--dtypes` names, in order, without repeats.
@@ -48,6 +88,9 @@ fn dtypes(list: &str) -> Result<Vec<&'static str>> {
 pub fn run(a: BenchArgs) -> Result<()> {
     let cfg = PolicyConfig::from_file(a.model)?;
     let dts = dtypes(a.dtypes)?;
+    if a.breakdown {
+        return breakdown(&a, &cfg, &dts);
+    }
     let mut ours = Vec::new();
     for d in &dts {
         let kind = if *d == "bf16" { Kind::BFloat16 } else { Kind::Float };

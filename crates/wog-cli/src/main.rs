@@ -78,6 +78,17 @@ enum Cmd {
         /// Dtypes to time, comma-separated: f32, bf16, auto (f32, plus bf16 where this machine runs it faster).
         #[arg(long, default_value = "auto")]
         dtypes: String,
+        /// Time one batch-1 chunk by part (vision tower, projector + LM, conditions, DiT plan, each Euler step,
+        /// the whole chunk) instead of the training step and chunk.
+        #[arg(long)]
+        breakdown: bool,
+        /// With --breakdown: also write the parts as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// With --breakdown: time this trained checkpoint (a run's out_dir or a step folder) instead of random
+        /// weights of --model.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
     },
     /// One-off prediction from the shell: image + instruction -> a [horizon, action_dim] chunk.
     Act {
@@ -242,9 +253,17 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Params { model, json } => params::run(&model, json),
         Cmd::Plot { runs, out, title } => plot::run(&runs, &out, title.as_deref()),
-        Cmd::Bench { model, batch, steps, torch, out, dtypes } => {
-            bench::run(bench::BenchArgs { model: &model, batch, steps, torch, out: out.as_deref(), dtypes: &dtypes })
-        }
+        Cmd::Bench { model, batch, steps, torch, out, dtypes, breakdown, json, checkpoint } => bench::run(bench::BenchArgs {
+            model: &model,
+            batch,
+            steps,
+            torch,
+            out: out.as_deref(),
+            dtypes: &dtypes,
+            breakdown,
+            json: json.as_deref(),
+            checkpoint: checkpoint.as_deref(),
+        }),
         Cmd::Act { checkpoint, image, prompt, resize, device, dtype, seed } => {
             serve::act(&checkpoint, &image, &prompt, resize, &device, &dtype, seed)
         }

@@ -83,6 +83,85 @@ pub fn time_preset(cfg: &PolicyConfig, b: i64, steps: usize, kind: Kind) -> Resu
     Ok(Timing { train_step_ms: median(train), chunk_ms: median(chunk) })
 }
 
+/// One chunk at batch 1 split into its parts, each timed on its own (median ms over `reps` calls after 2
+/// warm-ups, under `kind`'s autocast and no_grad), in the order the chunk runs them: the image conversion, the
+/// vision tower, projector + LM, the condition embedding, the DiT's per-chunk plan, each Euler step; then the same
+/// ten steps through the training path's `velocity` (what the plan saves), and last the whole chunk through
+/// [`TrainedPolicy::act`] (what a server calls: all of the above but the training-path row, plus un-normalising).
+/// `policy`: a preset's random policy (`Policy::new`) or a trained one (`wog_policy::trained::load_model`).
+pub fn chunk_breakdown(policy: Policy, reps: usize, kind: Kind) -> Result<Vec<(String, f64)>> {
+    let cfg = policy.cfg.clone();
+    let s = cfg.vlm.image_size as usize;
+    let pixels: Vec<u8> = (0..s * s * 3).map(|i| (i * 37 % 251) as u8).collect();
+    let instruction = "pick up the red block and place it in the bowl".to_string();
+    let u8_image = Tensor::from_slice(&pixels).view([1, s as i64, s as i64, 3]);
+    let obs = Observation::new(ImageU8::new(s, s, pixels).map_err(TrainError::Config)?, &instruction);
+    let steps = cfg.head.sample_steps.max(1);
+    let trained = TrainedPolicy::from_policy(policy, None).with_compute(kind);
+    let mut times: Vec<Vec<f64>> = vec![Vec::new(); 8 + steps];
+    // Each rep times the parts, then the whole chunk, so both see the same machine state.
+    for rep in 0..reps + 2 {
+        let mut lap = Vec::with_capacity(8 + steps);
+        {
+            let policy = trained.model();
+            let _g = wog_nn::no_grad_guard();
+            let mut clock = Instant::now();
+            let mut mark = |lap: &mut Vec<f64>| {
+                lap.push(clock.elapsed().as_secs_f64() * 1e3);
+                clock = Instant::now();
+            };
+            wog_nn::autocast::with_autocast(Device::Cpu, kind, || -> Result<()> {
+                let images = policy.prepare_images(&u8_image)?;
+                mark(&mut lap);
+                let feats = policy.vlm.vision_features(&images)?;
+                mark(&mut lap);
+                let last_k = cfg.predictor.last_k;
+                let out = policy.vlm.forward_features(&feats, std::slice::from_ref(&instruction), last_k)?;
+                mark(&mut lap);
+                let cond = policy.head.embed_conditions(&out.z, None, None);
+                mark(&mut lap);
+                let plan = policy.head.plan(&cond, steps);
+                mark(&mut lap);
+                let mut x = policy.chunk_noise(&[0]);
+                for i in 0..steps {
+                    x = policy.head.plan_step(&plan, &x, i);
+                    mark(&mut lap);
+                }
+                // Reading the result back makes every timed op finish (a no-op on the CPU: ops are synchronous).
+                let _ = x.sum(Kind::Float).double_value(&[]);
+                mark(&mut lap);
+                // The same integration through the training path's velocity (no plan), for what the plan saves.
+                let mut x = policy.chunk_noise(&[0]);
+                let dt = 1.0 / steps as f64;
+                for i in 0..steps {
+                    let tau = Tensor::full([1], i as f64 * dt, (Kind::Float, Device::Cpu));
+                    x = &x + policy.head.velocity(&x.to_kind(cond.kind()), &tau, &cond).to_kind(Kind::Float) * dt;
+                }
+                let _ = x.sum(Kind::Float).double_value(&[]);
+                mark(&mut lap);
+                Ok(())
+            })??;
+        }
+        let t = Instant::now();
+        trained.act(&obs)?;
+        lap.push(t.elapsed().as_secs_f64() * 1e3);
+        if rep >= 2 {
+            for (t, v) in times.iter_mut().zip(lap) {
+                t.push(v);
+            }
+        }
+    }
+    let mut names: Vec<String> =
+        ["image u8 -> f32", "vision tower", "projector + LM", "condition embedding", "DiT plan (once a chunk)"]
+            .into_iter()
+            .map(String::from)
+            .collect();
+    names.extend((0..steps).map(|i| format!("DiT Euler step {}", i + 1)));
+    names.extend(["read back".to_string(), format!("DiT, {steps} steps without the plan (training path)")]);
+    names.push("whole chunk (TrainedPolicy::act)".into());
+    Ok(names.into_iter().zip(times.into_iter().map(median)).collect())
+}
+
 /// Runs `bench/torch_reference.py` (under `$WOG_ROOT`) on the same preset in `dtypes` (comma list of f32, bf16):
 /// its JSON line (`train_step_ms` / `infer_ms`, each by dtype).
 pub fn torch_reference(model: &Path, batch: i64, steps: usize, dtypes: &str) -> Result<serde_json::Value> {

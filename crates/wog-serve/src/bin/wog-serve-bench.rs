@@ -44,7 +44,7 @@ async fn one_client(
     warmup: usize,
     n: usize,
     start: Arc<tokio::sync::Barrier>,
-) -> Result<Vec<f64>, String> {
+) -> Result<Vec<(f64, f64)>, String> {
     let hostport = url.trim_start_matches("ws://").split('/').next().unwrap_or_default().to_string();
     let tcp = tokio::net::TcpStream::connect(&hostport).await.map_err(|e| format!("connect {hostport}: {e}"))?;
     tcp.set_nodelay(true).map_err(|e| e.to_string())?;
@@ -62,17 +62,18 @@ async fn one_client(
         }
         let t0 = Instant::now();
         ws.send(Message::Binary(frame.clone().into())).await.map_err(|e| e.to_string())?;
-        match ws.next().await {
+        let policy_ms = match ws.next().await {
             Some(Ok(Message::Binary(b))) => {
                 let r = decode_reply(&b).map_err(|e| e.to_string())?;
                 if r.actions.data.is_empty() {
                     return Err("empty actions".into());
                 }
+                r.timing.policy_infer_ms.unwrap_or(f64::NAN)
             }
             other => return Err(format!("expected a reply, got {other:?}")),
-        }
+        };
         if i >= warmup {
-            lat.push(t0.elapsed().as_secs_f64() * 1e3);
+            lat.push((t0.elapsed().as_secs_f64() * 1e3, policy_ms));
         }
     }
     let _ = ws.close(None).await;
@@ -104,10 +105,15 @@ fn load(args: &[String]) -> Result<(), String> {
             all.extend(t.await.map_err(|e| e.to_string())??);
         }
         let wall = t0.elapsed().as_secs_f64();
+        // The server's own forward-pass time of each reply (`policy_timing.infer_ms`; NaN where it sent none).
+        let mut policy: Vec<f64> = all.iter().map(|l| l.1).filter(|v| v.is_finite()).collect();
+        policy.sort_by(f64::total_cmp);
+        let mut all: Vec<f64> = all.into_iter().map(|l| l.0).collect();
         all.sort_by(|a, b| a.partial_cmp(b).expect("finite latencies"));
         let mean = all.iter().sum::<f64>() / all.len() as f64;
+        let policy_p50 = if policy.is_empty() { "null".to_string() } else { format!("{:.3}", pct(&policy, 0.5)) };
         println!(
-            "{{\"url\": \"{url}\", \"clients\": {clients}, \"requests\": {}, \"size\": {size}, \"p50_ms\": {:.3}, \"p99_ms\": {:.3}, \"mean_ms\": {:.3}, \"throughput_rps\": {:.1}}}",
+            "{{\"url\": \"{url}\", \"clients\": {clients}, \"requests\": {}, \"size\": {size}, \"p50_ms\": {:.3}, \"p99_ms\": {:.3}, \"mean_ms\": {:.3}, \"throughput_rps\": {:.1}, \"policy_p50_ms\": {policy_p50}}}",
             all.len(),
             pct(&all, 0.5),
             pct(&all, 0.99),
