@@ -9,7 +9,7 @@ import re
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-ORDER = ["policy", "train", "vision", "lm", "loaders", "img_focus", "data", "serve", "dist", "sim"]
+ORDER = ["policy", "inference", "train", "vision", "lm", "loaders", "img_focus", "data", "serve", "dist", "sim"]
 
 
 def main():
