@@ -27,6 +27,15 @@ action first succeeded, the --hold frames after it keep the expert acting.
 
 Also writes <out>/expert_success.json: per task the expert's success rate on the layouts tried,
 episodes kept, steps, and generation time.
+
+Action-free videos (issue 13, the human-video path): `--action-free` writes the same expert rollouts without
+the `action` feature (and without `observation.state`, which a human video has no analogue of), so a trainer
+cannot supervise actions from them even by mistake: the mixture marks the dataset `has_actions = false` and
+it trains the condition loss only. Record them on layouts of their own (`--seed 2`: not the demos' 0, never the
+evaluation's 1) and, like human videos that differ from the robot's view, optionally under a visual change
+(`--shift lighting`, `table`, `camera` or a `+` combination, sim/metaworld/simlib.py):
+
+    ... gen_demos.py --out /work/data/mw-videos --episodes 50 --seed 2 --action-free --shift lighting
 """
 
 from __future__ import annotations
@@ -59,6 +68,13 @@ FEATURES = {
     "observation.environment_state": {"dtype": "float32", "shape": [simlib.ENV_STATE_DIM], "names": None},
     "action": {"dtype": "float32", "shape": [simlib.ACTION_DIM], "names": ["dx", "dy", "dz", "gripper"]},
 }
+
+
+def features(action_free: bool) -> dict:
+    """The dataset's features: all of FEATURES, or for action-free videos the image and the privileged state only."""
+    if not action_free:
+        return FEATURES
+    return {k: v for k, v in FEATURES.items() if k not in ("action", "observation.state")}
 
 
 def run_expert_episode(env: simlib.EpisodeEnv, policy, layout, record: bool = True, hold: int = 0) -> dict:
@@ -112,10 +128,10 @@ def generate_task(job) -> tuple[dict, list[dict]]:
 
     Picklable in and out, so that --workers can run tasks in separate processes.
     """
-    task, instruction, episodes, train_seed, eval_seed, max_attempts, hold, progress = job
+    task, instruction, episodes, train_seed, eval_seed, max_attempts, hold, progress, shift = job
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
     t0 = time.perf_counter()
-    env = simlib.EpisodeEnv(task)
+    env = simlib.EpisodeEnv(task, shift=simlib.VisualShift.parse(shift))
     policy = simlib.expert_policy(task)
     kept, tried, frames, render_s = [], 0, 0, 0.0
     sources, failures = [], []
@@ -175,6 +191,9 @@ def main(argv=None) -> int:
     ap.add_argument("--crf", type=int, default=23, help="h264 quality (LeRobot's default is 30; lower is better)")
     ap.add_argument("--gop", type=int, default=2, help="keyframe interval (LeRobot's default g=2: fast seeking)")
     ap.add_argument("--workers", type=int, default=1, help="tasks generated in parallel processes (default 1)")
+    ap.add_argument("--action-free", action="store_true",
+                    help="write action-free videos: no action or observation.state feature (has_actions = false)")
+    ap.add_argument("--shift", default="none", help="visual shift of the recording: none, lighting, table, camera, a+b")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     if args.seed == args.eval_seed:
@@ -186,7 +205,9 @@ def main(argv=None) -> int:
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
     try:
         tasks = simlib.resolve_tasks(args.tasks)
-        writer = LeRobotV3Writer(args.out, fps=simlib.FPS, features=FEATURES, robot_type="sawyer", crf=args.crf, gop=args.gop)
+        shift = simlib.VisualShift.parse(args.shift).name
+        writer = LeRobotV3Writer(args.out, fps=simlib.FPS, features=features(args.action_free), robot_type="sawyer",
+                                 crf=args.crf, gop=args.gop)
     except (simlib.SimError, DatasetWriteError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -205,11 +226,14 @@ def main(argv=None) -> int:
         "camera": simlib.CAMERA,
         "image_size": simlib.IMAGE_SIZE,
         "fps": simlib.FPS,
+        "action_free": args.action_free,
+        "shift": shift,
         "tasks": {},
     }
+    writer_features = features(args.action_free)
     t_all = time.perf_counter()
     jobs = [
-        (task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, args.hold, not args.no_progress)
+        (task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, args.hold, not args.no_progress, shift)
         for task, instr in tasks
     ]
     if args.workers > 1:
@@ -223,12 +247,13 @@ def main(argv=None) -> int:
     for task_report, episodes in results:
         task = task_report.pop("task")
         for ep, src in zip(episodes, task_report["episodes"]):
+            columns = {
+                "observation.state": ep["state"],
+                "observation.environment_state": ep["env_state"],
+                "action": ep["action"],
+            }
             src["episode_index"] = writer.add_episode(
-                columns={
-                    "observation.state": ep["state"],
-                    "observation.environment_state": ep["env_state"],
-                    "action": ep["action"],
-                },
+                columns={k: v for k, v in columns.items() if k in writer_features},
                 videos={"observation.image": ep["images"]},
                 task=task_report["instruction"],
             )

@@ -51,6 +51,8 @@ pub struct ServeArgs {
 /// libtorch intra-op threads while serving: `OMP_NUM_THREADS` when set, else every core but one (left to the
 /// websocket I/O thread). Measured with the tiny policy on the loaded 2-core box (bench/results/serve.md): 2 threads
 /// gave a 168 ms p50 round trip (6 s p99), 1 thread 12 ms, because spinning intra-op workers starve the I/O thread.
+/// On a quiet box two threads are faster (Meta-World preset, 1 client: 59.7 vs 74.6 ms p50,
+/// bench/results/inference.md): pass `--threads` on a machine that serves and does nothing else.
 fn serving_threads() -> Option<usize> {
     if std::env::var_os("OMP_NUM_THREADS").is_some() {
         return None;

@@ -109,6 +109,9 @@ struct Shared {
     probs: Vec<f64>,
     cumulative: Vec<f64>,
     cfg: LoaderConfig,
+    /// The training action width of the sources with actions (None: no source has any); samples of
+    /// action-free sources, which may have no action column at all, get masked zero actions of this width.
+    action_dim: Option<usize>,
 }
 
 impl Shared {
@@ -136,6 +139,10 @@ impl Shared {
             spec.decode_future = src.cache.is_none();
             spec.decode_current = !(src.cache_current && src.cache.is_some());
             let mut s = build_sample(ds, &src.name, ep, t, &spec, src.stats.as_ref(), &src.transform, src.has_actions)?;
+            if let (false, Some(dim)) = (s.has_actions, self.action_dim) {
+                s.actions = vec![0.0; spec.horizon * dim];
+                s.action_dim = dim;
+            }
             if self.cfg.augment.enabled {
                 let d = self.cfg.augment.draw(&mut rng);
                 s.image = d.apply(&s.image);
@@ -264,7 +271,11 @@ impl Loader {
         let total: f64 = probs.iter().sum();
         let probs: Vec<f64> = probs.iter().map(|p| p / total).collect();
         let cumulative = crate::mixture::cumulative(&probs);
-        let shared = Arc::new(Shared { sources, probs, cumulative, cfg });
+        let action_dim = sources
+            .iter()
+            .find(|s| s.has_actions)
+            .and_then(|s| s.dataset.column(&s.spec.action_key).map(|c| s.transform.out_dim(c.dim)));
+        let shared = Arc::new(Shared { sources, probs, cumulative, cfg, action_dim });
         Ok(Self {
             shared,
             position: 0,

@@ -282,3 +282,91 @@ fn human_data_strategies_mask_the_action_loss_of_unannotated_videos_only() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Issue 13: Meta-World action-free videos (sim/metaworld/gen_demos.py --action-free: no `action` column at all)
+/// mixed with labelled demos. The videos' samples carry no action supervision — their flow loss does not move
+/// whatever their actions are — while the labelled ones do, and the mixture trains stage I (labelled) then
+/// stage II (both: the videos feed the condition loss).
+#[test]
+fn action_free_metaworld_videos_carry_no_action_loss_and_the_mixture_trains() {
+    let _serial = serial();
+    let dir = tmp("action-free");
+    std::fs::create_dir_all(&dir).unwrap();
+    let fixtures = repo().join("fixtures/metaworld");
+    let mix = |name: &str, videos: bool| {
+        let mut text = format!(
+            "name = \"{name}\"\nmode = \"weights\"\n\n[[datasets]]\nname = \"demos\"\npath = \"labelled\"\nweight = 0.5\n"
+        );
+        if videos {
+            text += "\n[[datasets]]\nname = \"videos\"\npath = \"action_free\"\nweight = 0.5\nhas_actions = false\n";
+        }
+        let p = dir.join(format!("{name}.toml"));
+        std::fs::write(&p, text).unwrap();
+        p
+    };
+    let data = |m: &Path| {
+        vec![
+            format!("data.mixture=\"{}\"", m.display()),
+            format!("data.data_root=\"{}\"", fixtures.display()),
+            "data.sample.image_key=\"observation.image\"".into(),
+            "data.sample.action_key=\"action\"".into(),
+            "data.sample.image_size=[32, 32]".into(),
+            "data.loader.workers=1".into(),
+            "data.loader.prefetch=1".into(),
+            "model_patch.head.action_dim=4".into(),
+            "run.steps=4".into(),
+            "batch.size=8".into(),
+        ]
+    };
+    let s1 = data(&mix("demos", false));
+    let s1: Vec<&str> = s1.iter().map(String::as_str).collect();
+    // The human-data presets (LeRobot mixtures): stage I on the labelled demos, stage II on demos + videos.
+    wog_train::Trainer::new(preset("human/va-stage1", &dir.join("stage1"), &s1), false).unwrap().run().unwrap();
+    let mut s2 = data(&mix("demos-and-videos", true));
+    s2.push(format!("run.init_from=\"{}\"", dir.join("stage1").display()));
+    let s2: Vec<&str> = s2.iter().map(String::as_str).collect();
+    let cfg = preset("human/v-stage2", &dir.join("stage2"), &s2);
+    let mut src = wog_train::data::open_source(&cfg.data, 0, 16, None).unwrap();
+    let names = src.dataset_names();
+    let video = names.iter().position(|n| n == "videos").unwrap();
+    let mut b = src.next_batch(16).unwrap();
+    while !(b.dataset.contains(&video) && b.dataset.iter().any(|&d| d != video)) {
+        b = src.next_batch(16).unwrap();
+    }
+    let h = b.horizon * b.action_dim;
+    for (i, &d) in b.dataset.iter().enumerate() {
+        assert_eq!(b.has_actions[i] == 0.0, d == video, "sample {i} of {}", names[d]);
+        if d == video {
+            assert!(b.action_mask[i * b.horizon..(i + 1) * b.horizon].iter().all(|&m| m == 0.0));
+        }
+    }
+    drop(src);
+    let mut t = wog_train::Trainer::new(cfg, false).unwrap();
+    let obj = wog_model::Objective::stage2();
+    // The flow loss of the same batch, same noise and tau (reseeded), with some rows' actions replaced.
+    let flow = |hb: &wog_train::data::HostBatch| {
+        wog_nn::manual_seed(5);
+        let out = wog_nn::no_grad(|| t.policy.loss(&hb.to_policy_batch(wog_nn::Device::Cpu), &obj)).unwrap();
+        f64::try_from(&out.flow).unwrap()
+    };
+    let perturbed = |rows_of: &dyn Fn(usize) -> bool| {
+        let mut p = b.rows(0, b.batch);
+        for (i, &d) in b.dataset.iter().enumerate() {
+            if rows_of(d) {
+                p.actions[i * h..(i + 1) * h].iter_mut().for_each(|a| *a = 25.0);
+            }
+        }
+        p
+    };
+    let base = flow(&b);
+    let videos_changed = flow(&perturbed(&|d| d == video));
+    let demos_changed = flow(&perturbed(&|d| d != video));
+    assert_eq!(base, videos_changed, "the action-free samples' actions reach the flow loss");
+    assert!((demos_changed - base).abs() > 1.0, "the labelled samples' actions do not: {base} vs {demos_changed}");
+    let before = wog_nn::params::snapshot(&t.policy.vs);
+    let r = t.run().unwrap();
+    assert!(r.losses.iter().all(|l| l.is_finite()), "{:?}", r.losses);
+    let (p, np) = changed(&before, &t, "predictor.");
+    assert!(p > np / 2, "stage II trains the predictor on the mixture ({p} of {np})");
+    let _ = std::fs::remove_dir_all(&dir);
+}
