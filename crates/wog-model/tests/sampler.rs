@@ -3,26 +3,13 @@
 //! parameter random (adaLN-Zero's zero init would make the velocity 0 and the test vacuous), its chunks equal a
 //! plain Euler loop over `velocity` to 1e-5 — with one condition token (inference: z) and with several
 //! (stage I's [z; O^c]), one action per DiT token and four.
-use wog_model::config::{HeadConfig, TauSampling};
+use wog_model::config::HeadConfig;
 use wog_model::head::DitHead;
 use wog_nn::{Device, Kind, Tensor, VarStore};
 
 fn head(action_patch: i64) -> (VarStore, DitHead) {
-    let cfg = HeadConfig {
-        action_dim: 4,
-        horizon: 16,
-        action_patch,
-        hidden_size: 64,
-        depth: 3,
-        num_heads: 4,
-        mlp_ratio: 4.0,
-        sample_steps: 10,
-        sample_noise: 1.0,
-        tau_sampling: TauSampling::Uniform,
-        train_repeats: 1,
-        state_dim: None,
-        condition_on_z: true,
-    };
+    // CogACT-S's head settings (16 steps, 10 Euler steps, noise scale 1), at test width.
+    let cfg = HeadConfig { hidden_size: 64, depth: 3, num_heads: 4, action_patch, ..HeadConfig::cogact("S", 4).unwrap() };
     let vs = VarStore::new(Device::Cpu);
     let head = DitHead::new(vs.root(), &cfg, 24, 32, 16);
     wog_nn::no_grad(|| {
