@@ -253,17 +253,19 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Params { model, json } => params::run(&model, json),
         Cmd::Plot { runs, out, title } => plot::run(&runs, &out, title.as_deref()),
-        Cmd::Bench { model, batch, steps, torch, out, dtypes, breakdown, json, checkpoint } => bench::run(bench::BenchArgs {
-            model: &model,
-            batch,
-            steps,
-            torch,
-            out: out.as_deref(),
-            dtypes: &dtypes,
-            breakdown,
-            json: json.as_deref(),
-            checkpoint: checkpoint.as_deref(),
-        }),
+        Cmd::Bench { model, batch, steps, torch, out, dtypes, breakdown, json, checkpoint } => {
+            bench::run(bench::BenchArgs {
+                model: &model,
+                batch,
+                steps,
+                torch,
+                out: out.as_deref(),
+                dtypes: &dtypes,
+                breakdown,
+                json: json.as_deref(),
+                checkpoint: checkpoint.as_deref(),
+            })
+        }
         Cmd::Act { checkpoint, image, prompt, resize, device, dtype, seed } => {
             serve::act(&checkpoint, &image, &prompt, resize, &device, &dtype, seed)
         }

@@ -157,12 +157,6 @@ pub struct SamplePlan {
     positions: Tensor,
 }
 
-impl SamplePlan {
-    pub fn steps(&self) -> usize {
-        self.steps
-    }
-}
-
 /// The DiT action head: predicts the rectified-flow velocity of a whole action chunk.
 #[derive(Debug)]
 pub struct DitHead {
@@ -339,7 +333,8 @@ impl DitHead {
             .map(|i| per_block.iter().map(|b| std::array::from_fn(|j| b[i][j].shallow_clone())).collect())
             .collect();
         let fm = self.final_ada_ln.forward(&t.silu()).unsqueeze(1).chunk(2, -1);
-        let final_mods = (0..steps).map(|i| [fm[0].narrow(0, i as i64, 1), fm[1].narrow(0, i as i64, 1) + 1.0]).collect();
+        let final_mods =
+            (0..steps).map(|i| [fm[0].narrow(0, i as i64, 1), fm[1].narrow(0, i as i64, 1) + 1.0]).collect();
         SamplePlan {
             steps,
             kind,

@@ -9,7 +9,8 @@ use wog_nn::{Device, Kind, Tensor, VarStore};
 
 fn head(action_patch: i64) -> (VarStore, DitHead) {
     // CogACT-S's head settings (16 steps, 10 Euler steps, noise scale 1), at test width.
-    let cfg = HeadConfig { hidden_size: 64, depth: 3, num_heads: 4, action_patch, ..HeadConfig::cogact("S", 4).unwrap() };
+    let cfg =
+        HeadConfig { hidden_size: 64, depth: 3, num_heads: 4, action_patch, ..HeadConfig::cogact("S", 4).unwrap() };
     let vs = VarStore::new(Device::Cpu);
     let head = DitHead::new(vs.root(), &cfg, 24, 32, 16);
     wog_nn::no_grad(|| {
@@ -43,7 +44,9 @@ fn check(action_patch: i64, oc_tokens: Option<i64>) {
     let (ours, want) = wog_nn::no_grad(|| (head.sample_from(&cond, &noise, 10), reference(&head, &cond, &noise, 10)));
     let diff = f64::try_from((&ours - &want).abs().max()).unwrap();
     let moved = f64::try_from((&want - &noise).abs().max()).unwrap();
-    eprintln!("action_patch {action_patch}, O^c {oc_tokens:?}: max |planned - reference| {diff:.2e}, chunk moved {moved:.2}");
+    eprintln!(
+        "action_patch {action_patch}, O^c {oc_tokens:?}: max |planned - reference| {diff:.2e}, chunk moved {moved:.2}"
+    );
     assert!(moved > 0.5, "the velocity is ~0 ({moved}): the comparison says nothing");
     assert!(diff <= 1e-5, "the planned sampler differs from the training path's velocity by {diff}");
 }

@@ -97,23 +97,29 @@ impl Attention {
     /// Projects to heads. `x`: [b, n, dim], `ctx`: [b, m, kv_dim] ->
     /// q [b, heads, n, hd], k/v [b, kv_heads, m, hd].
     pub fn project(&self, x: &Tensor, ctx: &Tensor) -> (Tensor, Tensor, Tensor) {
-        let (b, n) = (x.size()[0], x.size()[1]);
-        let m = ctx.size()[1];
-        let hd = self.cfg.head_dim;
-        let (q, k, v) = match &self.proj {
+        match &self.proj {
             Proj::Fused(qkv) => {
+                // Fused weights are self-attention's: q, k and v all come from x.
                 let y = qkv.forward(x);
-                let q_out = self.cfg.num_heads * hd;
-                let kv_out = self.cfg.num_kv_heads * hd;
-                (y.narrow(-1, 0, q_out), y.narrow(-1, q_out, kv_out), y.narrow(-1, q_out + kv_out, kv_out))
+                let (q_out, kv_out) =
+                    (self.cfg.num_heads * self.cfg.head_dim, self.cfg.num_kv_heads * self.cfg.head_dim);
+                (
+                    self.heads(y.narrow(-1, 0, q_out), self.cfg.num_heads),
+                    self.heads(y.narrow(-1, q_out, kv_out), self.cfg.num_kv_heads),
+                    self.heads(y.narrow(-1, q_out + kv_out, kv_out), self.cfg.num_kv_heads),
+                )
             }
-            Proj::Separate { q, k, v } => (q.forward(x), k.forward(ctx), v.forward(ctx)),
-        };
-        (
-            q.view([b, n, self.cfg.num_heads, hd]).transpose(1, 2),
-            k.view([b, m, self.cfg.num_kv_heads, hd]).transpose(1, 2),
-            v.view([b, m, self.cfg.num_kv_heads, hd]).transpose(1, 2),
-        )
+            Proj::Separate { q, .. } => {
+                let (k, v) = self.project_kv(ctx);
+                (self.heads(q.forward(x), self.cfg.num_heads), k, v)
+            }
+        }
+    }
+
+    /// [b, n, heads·hd] -> [b, heads, n, hd]
+    fn heads(&self, t: Tensor, heads: i64) -> Tensor {
+        let (b, n) = (t.size()[0], t.size()[1]);
+        t.view([b, n, heads, self.cfg.head_dim]).transpose(1, 2)
     }
 
     /// Attends projected heads and applies the output projection.
@@ -146,31 +152,25 @@ impl Attention {
     /// The keys and values of a context, to reuse over several queries of the same context
     /// ([`Attention::forward_cross_kv`]). `ctx`: [b, m, kv_dim] -> k/v [b, kv_heads, m, hd].
     pub fn project_kv(&self, ctx: &Tensor) -> (Tensor, Tensor) {
-        let (b, m) = (ctx.size()[0], ctx.size()[1]);
-        let hd = self.cfg.head_dim;
-        let kv_out = self.cfg.num_kv_heads * hd;
+        let kv_out = self.cfg.num_kv_heads * self.cfg.head_dim;
         let (k, v) = match &self.proj {
             Proj::Fused(qkv) => {
                 let y = qkv.forward(ctx);
-                let q_out = self.cfg.num_heads * hd;
+                let q_out = self.cfg.num_heads * self.cfg.head_dim;
                 (y.narrow(-1, q_out, kv_out), y.narrow(-1, q_out + kv_out, kv_out))
             }
             Proj::Separate { k, v, .. } => (k.forward(ctx), v.forward(ctx)),
         };
-        let heads = |t: Tensor| t.view([b, m, self.cfg.num_kv_heads, hd]).transpose(1, 2);
-        (heads(k), heads(v))
+        (self.heads(k, self.cfg.num_kv_heads), self.heads(v, self.cfg.num_kv_heads))
     }
 
     /// Cross-attention to keys/values from [`Attention::project_kv`]. `x`: [b, n, dim] -> [b, n, dim].
     pub fn forward_cross_kv(&self, x: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Tensor {
-        let (b, n) = (x.size()[0], x.size()[1]);
-        let hd = self.cfg.head_dim;
         let q = match &self.proj {
-            Proj::Fused(qkv) => qkv.forward(x).narrow(-1, 0, self.cfg.num_heads * hd),
+            Proj::Fused(qkv) => qkv.forward(x).narrow(-1, 0, self.cfg.num_heads * self.cfg.head_dim),
             Proj::Separate { q, .. } => q.forward(x),
         };
-        let q = q.view([b, n, self.cfg.num_heads, hd]).transpose(1, 2);
-        self.attend(&q, k, v, mask, false)
+        self.attend(&self.heads(q, self.cfg.num_heads), k, v, mask, false)
     }
 
     /// The output of attending to a single key/value token, whatever the queries: softmax over one key is
