@@ -192,3 +192,28 @@ def test_visual_defaults_belong_to_their_model():
         simlib.apply_visual_shift(b.model, simlib.VisualShift(table_color=True), simlib.save_visuals(a.model))
     a.close()
     b.close()
+
+
+def test_action_free_videos_have_no_action_or_state_and_record_their_shift(tmp_path):
+    """--action-free: no column a trainer could take actions from; --shift changes the pixels, not the rollout."""
+    plain, shifted = tmp_path / "plain", tmp_path / "videos"
+    common = ["--tasks", "reach-v3", "--episodes", "1", "--seed", "2", "--no-progress"]
+    assert gen_demos.main(common + ["--out", str(plain)]) == 0
+    assert gen_demos.main(common + ["--out", str(shifted), "--action-free", "--shift", "lighting"]) == 0
+    info = json.loads((shifted / "meta/info.json").read_text())
+    assert "action" not in info["features"] and "observation.state" not in info["features"]
+    cols = pq.read_table(shifted / "data/chunk-000/file-000.parquet").column_names
+    assert "action" not in cols and "observation.state" not in cols and "observation.environment_state" in cols
+    report = json.loads((shifted / "expert_success.json").read_text())
+    assert report["action_free"] is True and report["shift"] == "lighting"
+    assert report["tasks"]["reach-v3"]["episodes"][0]["seed"] == 2
+    # The same layout and expert: the same states, other pixels.
+    env_a = pq.read_table(plain / "data/chunk-000/file-000.parquet").column("observation.environment_state")
+    env_b = pq.read_table(shifted / "data/chunk-000/file-000.parquet").column("observation.environment_state")
+    assert env_a.to_pylist() == env_b.to_pylist()
+
+    def first_frame(root):
+        with av.open(str(root / "videos/observation.image/chunk-000/file-000.mp4")) as c:
+            return next(c.decode(video=0)).to_ndarray(format="rgb24").astype(np.float32)
+
+    assert np.abs(first_frame(plain) - first_frame(shifted)).mean() > 5.0
