@@ -26,7 +26,7 @@ pub struct BenchArgs<'a> {
 fn breakdown(a: &BenchArgs, cfg: &PolicyConfig, dts: &[&str]) -> Result<()> {
     let mut cols = Vec::new();
     for d in dts {
-        let kind = if *d == "bf16" { Kind::BFloat16 } else { Kind::Float };
+        let kind = kind_of(d);
         let policy = match a.checkpoint {
             Some(ck) => wog_policy::trained::load_model(ck, wog_nn::Device::Cpu)?.0,
             None => wog_model::Policy::new(cfg, wog_nn::Device::Cpu, 0)?,
@@ -55,6 +55,15 @@ fn breakdown(a: &BenchArgs, cfg: &PolicyConfig, dts: &[&str]) -> Result<()> {
         std::fs::write(path, serde_json::to_string_pretty(&doc)?).with_context(|| path.display().to_string())?;
     }
     Ok(())
+}
+
+/// The compute kind of a dtype name from [`dtypes`].
+fn kind_of(dtype: &str) -> Kind {
+    if dtype == "bf16" {
+        Kind::BFloat16
+    } else {
+        Kind::Float
+    }
 }
 
 /// The dtypes `--dtypes` names, in order, without repeats.
@@ -93,7 +102,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     }
     let mut ours = Vec::new();
     for d in &dts {
-        let kind = if *d == "bf16" { Kind::BFloat16 } else { Kind::Float };
+        let kind = kind_of(d);
         ours.push(time_preset(&cfg, a.batch, a.steps, kind)?);
     }
     let torch = if a.torch { Some(torch_reference(a.model, a.batch, a.steps, &dts.join(","))?) } else { None };

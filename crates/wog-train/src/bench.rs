@@ -40,6 +40,13 @@ pub fn random_batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
     }
 }
 
+/// The observation every chunk timing acts on: a fixed s×s pattern image and one instruction.
+fn bench_observation(s: usize) -> Result<Observation> {
+    let pixels: Vec<u8> = (0..s * s * 3).map(|i| (i * 37 % 251) as u8).collect();
+    let image = ImageU8::new(s, s, pixels).map_err(TrainError::Config)?;
+    Ok(Observation::new(image, "pick up the red block and place it in the bowl"))
+}
+
 /// Times `steps` training steps at batch `b` and `steps` chunks (after 2 warm-up calls each). `kind` is the
 /// compute dtype: f32, or bf16 by libtorch's autocast from the f32 weights, as `run.dtype = "bf16"` trains and
 /// as the PyTorch reference runs; backward runs outside autocast.
@@ -64,10 +71,7 @@ pub fn time_preset(cfg: &PolicyConfig, b: i64, steps: usize, kind: Kind) -> Resu
             train.push(t.elapsed().as_secs_f64() * 1e3);
         }
     }
-    let s = cfg.vlm.image_size as usize;
-    let pixels: Vec<u8> = (0..s * s * 3).map(|i| (i * 37 % 251) as u8).collect();
-    let image = ImageU8::new(s, s, pixels).map_err(TrainError::Config)?;
-    let obs = Observation::new(image, "pick up the red block and place it in the bowl");
+    let obs = bench_observation(cfg.vlm.image_size as usize)?;
     let trained = TrainedPolicy::from_policy(policy, None).with_compute(kind);
     let mut chunk = Vec::new();
     for i in 0..steps + 2 {
@@ -91,11 +95,10 @@ pub fn time_preset(cfg: &PolicyConfig, b: i64, steps: usize, kind: Kind) -> Resu
 /// `policy`: a preset's random policy (`Policy::new`) or a trained one (`wog_policy::trained::load_model`).
 pub fn chunk_breakdown(policy: Policy, reps: usize, kind: Kind) -> Result<Vec<(String, f64)>> {
     let cfg = policy.cfg.clone();
-    let s = cfg.vlm.image_size as usize;
-    let pixels: Vec<u8> = (0..s * s * 3).map(|i| (i * 37 % 251) as u8).collect();
-    let instruction = "pick up the red block and place it in the bowl".to_string();
-    let u8_image = Tensor::from_slice(&pixels).view([1, s as i64, s as i64, 3]);
-    let obs = Observation::new(ImageU8::new(s, s, pixels).map_err(TrainError::Config)?, &instruction);
+    let s = cfg.vlm.image_size as i64;
+    let obs = bench_observation(s as usize)?;
+    let instruction = obs.prompt.clone();
+    let u8_image = Tensor::from_slice(&obs.image.data).view([1, s, s, 3]);
     let steps = cfg.head.sample_steps.max(1);
     let trained = TrainedPolicy::from_policy(policy, None).with_compute(kind);
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); 8 + steps];
