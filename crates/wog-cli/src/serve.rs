@@ -46,6 +46,9 @@ pub struct ServeArgs {
     /// integrates every chunk from the noise mean (deterministic), values in between lower the temperature.
     #[arg(long)]
     pub sample_noise: Option<f64>,
+    /// Act with the optimizer's weights even when the checkpoint keeps an EMA of them (the default acts with the EMA).
+    #[arg(long)]
+    pub raw_weights: bool,
 }
 
 /// libtorch intra-op threads while serving: `OMP_NUM_THREADS` when set, else every core but one (left to the
@@ -65,7 +68,8 @@ pub fn run(a: ServeArgs) -> Result<()> {
         wog_nn::set_num_threads(n);
     }
     tracing::info!("libtorch intra-op threads: {}", wog_nn::get_num_threads());
-    let mut backend = TrainedPolicy::load(&a.checkpoint, &a.device, &a.dtype)
+    let weights = if a.raw_weights { wog_policy::Weights::Raw } else { wog_policy::Weights::Ema };
+    let mut backend = TrainedPolicy::load_with(&a.checkpoint, &a.device, &a.dtype, weights)
         .with_context(|| format!("{}: cannot load the checkpoint", a.checkpoint.display()))?;
     if let Some(scale) = a.sample_noise {
         backend = backend.with_sample_noise(scale);

@@ -29,7 +29,7 @@ pub mod trained;
 
 pub use checkpoint::Checkpoint;
 pub use norm::{ActionNorm, StateNorm};
-pub use trained::{apply_ema, load_weights, TrainedPolicy};
+pub use trained::{apply_ema, load_weights, TrainedPolicy, Weights};
 pub use wog_serve::{ActionChunk, AdaptiveEnsembler, ImageU8, Observation, ReplanExecutor, ServerMetadata};
 
 #[derive(Debug, thiserror::Error)]

@@ -44,9 +44,24 @@ pub fn apply_ema(policy: &Policy, ck: &Checkpoint) -> Result<usize> {
     Ok(n)
 }
 
+/// Which weights of a checkpoint act.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Weights {
+    /// The EMA weights when the run kept one (`[ema]`), else the trained weights.
+    #[default]
+    Ema,
+    /// The optimizer's weights at the checkpoint's step, ignoring any EMA (to measure what the EMA buys).
+    Raw,
+}
+
 /// The model of a checkpoint folder (a `step-N` folder, its `checkpoints/` parent or a run's out_dir), with its
 /// weights and EMA applied, and the opened checkpoint.
 pub fn load_model(path: &Path, device: wog_nn::Device) -> Result<(Policy, Checkpoint)> {
+    load_model_with(path, device, Weights::Ema)
+}
+
+/// [`load_model`] with the choice of [`Weights`].
+pub fn load_model_with(path: &Path, device: wog_nn::Device, weights: Weights) -> Result<(Policy, Checkpoint)> {
     let ck = Checkpoint::open(path)?;
     let text = ck
         .read_text("policy.toml")?
@@ -54,7 +69,12 @@ pub fn load_model(path: &Path, device: wog_nn::Device) -> Result<(Policy, Checkp
     let cfg = PolicyConfig::from_toml(&text, &ck.dir.join("policy.toml").display().to_string())?;
     let policy = Policy::new(&cfg, device, ck.state.seed)?;
     load_weights(&policy, &ck, true)?;
-    apply_ema(&policy, &ck)?;
+    if weights == Weights::Ema {
+        let n = apply_ema(&policy, &ck)?;
+        if n > 0 {
+            tracing::info!("acting with the EMA of {n} trained tensors");
+        }
+    }
     Ok((policy, ck))
 }
 
@@ -87,6 +107,11 @@ impl TrainedPolicy {
     /// only where a short matmul probe finds it faster; the log says which and why, and an explicit `bf16` on a
     /// CPU without fast bf16 is warned about with the measured ratio).
     pub fn load(path: &Path, device: &str, dtype: &str) -> Result<Self> {
+        Self::load_with(path, device, dtype, Weights::Ema)
+    }
+
+    /// [`TrainedPolicy::load`] with the choice of [`Weights`] (`wog serve --raw-weights`).
+    pub fn load_with(path: &Path, device: &str, dtype: &str, weights: Weights) -> Result<Self> {
         let device = wog_nn::parse_device(device)?;
         let choice = wog_nn::autocast::resolve_dtype(dtype, device).map_err(|_| PolicyError::Dtype(dtype.into()))?;
         // A measured choice is logged (a slow bf16 as a warning); an explicit f32 is not news.
@@ -96,7 +121,7 @@ impl TrainedPolicy {
             None => tracing::debug!("{}", choice.reason),
         }
         let compute = choice.kind;
-        let (policy, ck) = load_model(path, device)?;
+        let (policy, ck) = load_model_with(path, device, weights)?;
         let norm = ActionNorm::from_checkpoint(&ck)?;
         Ok(Self::from_policy(policy, norm).with_compute(compute))
     }

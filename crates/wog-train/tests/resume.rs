@@ -7,12 +7,15 @@ use common::*;
 fn killed_and_resumed_reproduces_the_uninterrupted_run() {
     let dir = tmp("resume");
     let full = dir.join("full");
-    let mut a = wog_train::Trainer::new(preset("stage1", &full, &["run.steps=40", "run.save_every=0"]), false).unwrap();
+    let mut a =
+        wog_train::Trainer::new(preset("stage1", &full, &["run.steps=40", "run.save_every=0", "ema.decay=0.9"]), false)
+            .unwrap();
     let ra = a.run().unwrap();
     let part = dir.join("part");
-    let sets = ["run.steps=40", "run.save_every=20"];
+    let sets = ["run.steps=40", "run.save_every=20", "ema.decay=0.9"];
     let mut b =
-        wog_train::Trainer::new(preset("stage1", &part, &[sets[0], sets[1], "run.stop_after=20"]), false).unwrap();
+        wog_train::Trainer::new(preset("stage1", &part, &[sets[0], sets[1], sets[2], "run.stop_after=20"]), false)
+            .unwrap();
     let rb1 = b.run().unwrap();
     assert_eq!(rb1.steps_done, 20);
     drop(b);
@@ -23,6 +26,13 @@ fn killed_and_resumed_reproduces_the_uninterrupted_run() {
     let wa = a.policy.vs.variables();
     for (n, t) in c.policy.vs.variables() {
         assert!(t.equal(&wa[&n]), "{n} differs after resume");
+    }
+    // The EMA survives the kill too: the policy acts with the same averaged weights.
+    let (ema_a, _) = wog_policy::trained::load_model(&ra.checkpoint, wog_nn::Device::Cpu).unwrap();
+    let (ema_c, _) = wog_policy::trained::load_model(&rb2.checkpoint, wog_nn::Device::Cpu).unwrap();
+    let ema_c = ema_c.vs.variables();
+    for (n, t) in ema_a.vs.variables() {
+        assert!(t.equal(&ema_c[&n]), "EMA of {n} differs after resume");
     }
     // The metrics file of the resumed run holds every step once.
     let steps: Vec<u64> =
