@@ -40,6 +40,10 @@ import stats  # noqa: E402
 ROOT = Path(__file__).resolve().parents[2]
 SIM_PY = sys.executable
 VARIANTS = ("vanilla", "wog", "no-cotrain")
+# The paired differences the tables report, (a, b) for a − b.
+DEFAULT_TASKS = ("reach-v3,push-v3,pick-place-v3,door-open-v3,drawer-open-v3,drawer-close-v3,"
+                 "button-press-topdown-v3,button-press-v3,window-open-v3,window-close-v3")
+PAIRS = (("wog", "vanilla"), ("no-cotrain", "vanilla"), ("wog", "no-cotrain"))
 
 
 def log(msg: str) -> None:
@@ -74,11 +78,13 @@ def free_port() -> int:
 
 def train(wog: str, preset: str, out: Path, steps: int, seed: int, data: Path, extra: list[str],
           threads: int = 0) -> float:
-    """One `wog train`; returns its wall time in seconds (0 when the checkpoint already exists)."""
+    """One `wog train` on `data` (a LeRobot dataset, or a mixture `.toml`); returns its wall time in seconds (0 when
+    the checkpoint already exists)."""
     if (out / "checkpoints" / "latest").exists():
         log(f"  {out} exists, kept")
         return json.loads((out / "bench_train.json").read_text())["seconds"] if (out / "bench_train.json").exists() else 0.0
-    sets = [f"run.steps={steps}", f"run.seed={seed}", f'run.out_dir="{out}"', f'data.dataset="{data}"', *extra]
+    source = f'data.mixture="{data}"' if data.suffix == ".toml" else f'data.dataset="{data}"'
+    sets = [f"run.steps={steps}", f"run.seed={seed}", f'run.out_dir="{out}"', source, *extra]
     if threads:
         sets.append(f"run.threads={threads}")
     cmd = [wog, "train", "--config", f"configs/train/metaworld/{preset}.toml"]
@@ -219,7 +225,7 @@ def spread(xs: list[float]) -> tuple[float, float]:
     return statistics.fmean(xs), (statistics.stdev(xs) if len(xs) > 1 else 0.0)
 
 
-def tables(summary: dict, tasks: list[str], conditions: list[str]) -> str:
+def tables(summary: dict, tasks: list[str], conditions: list[str], variants=VARIANTS, pairs=PAIRS) -> str:
     seeds = summary["seeds"]
     lines = [f"Success rate in % on held-out MT1 seed-1 layouts, mean ± standard deviation over training seeds "
              f"{', '.join(map(str, seeds))}; {summary['eval_episodes']} episodes per task, seed and condition; "
@@ -228,7 +234,7 @@ def tables(summary: dict, tasks: list[str], conditions: list[str]) -> str:
     for cond in conditions:
         lines += [f"**{cond}**", "", "| policy | " + " | ".join(short) + " | **avg** |",
                   "|---|" + "---|" * (len(tasks) + 1)]
-        for v in ("expert",) + VARIANTS:
+        for v in ("expert", *variants):
             runs = summary["results"].get(v)
             if not runs:
                 continue
@@ -246,23 +252,24 @@ def tables(summary: dict, tasks: list[str], conditions: list[str]) -> str:
             avg = f"**{m:.1f} ± {s:.1f}**" if len(avgs) > 1 else f"**{m:.1f}**"
             lines.append(f"| {v} | " + " | ".join(cells) + f" | {avg} |")
         lines.append("")
-    lines += interval_tables(summary, tasks, conditions)
+    lines += interval_tables(summary, tasks, conditions, variants, pairs)
     t = summary["train_seconds"]
     lines.append("Training wall time per seed (minutes, mean over seeds): " + ", ".join(
         f"{k} {statistics.fmean(v) / 60:.1f}" for k, v in t.items() if v))
     return "\n".join(lines) + "\n"
 
 
-def interval_tables(summary: dict, tasks: list[str], conditions: list[str]) -> list[str]:
+def interval_tables(summary: dict, tasks: list[str], conditions: list[str], variants=VARIANTS,
+                    pairs=PAIRS) -> list[str]:
     """Suite averages with 95 % hierarchical-bootstrap intervals (seeds, then layouts), and the paired differences
     between variants (same seeds, same layouts) with their intervals (sim/metaworld/stats.py)."""
     res = summary["results"]
     runs = {v: {c: [o for r in res.get(v, []) if (o := stats.outcomes(r, c, tasks)) is not None] for c in conditions}
-            for v in ("expert",) + VARIANTS}
+            for v in ("expert", *variants)}
     lines = ["**Suite average with 95 % interval** (bootstrap over training seeds, then episodes; "
              "episodes per cell: seeds x episodes per task x tasks)", "",
              "| policy | " + " | ".join(conditions) + " |", "|---|" + "---|" * len(conditions)]
-    for v in ("expert",) + VARIANTS:
+    for v in ("expert", *variants):
         if not any(runs[v][c] for c in conditions):
             continue
         cells = []
@@ -275,7 +282,6 @@ def interval_tables(summary: dict, tasks: list[str], conditions: list[str]) -> l
             n = sum(int(r.size) for r in rs)
             cells.append(f"{m:.1f} [{lo:.1f}, {hi:.1f}] (n={n})")
         lines.append(f"| {v} | " + " | ".join(cells) + " |")
-    pairs = [("wog", "vanilla"), ("no-cotrain", "vanilla"), ("wog", "no-cotrain")]
     diff_rows = []
     for a, b in pairs:
         cells = []
@@ -294,7 +300,7 @@ def interval_tables(summary: dict, tasks: list[str], conditions: list[str]) -> l
     return lines + [""]
 
 
-def bar_chart(summary: dict, tasks: list[str], conditions: list[str], path: Path) -> None:
+def bar_chart(summary: dict, tasks: list[str], conditions: list[str], path: Path, variants=VARIANTS) -> None:
     try:
         import matplotlib
 
@@ -308,7 +314,7 @@ def bar_chart(summary: dict, tasks: list[str], conditions: list[str], path: Path
     cols = [t.removesuffix("-v3") for t in tasks] + ["avg"]
     fig, axes = plt.subplots(len(conditions), 1, figsize=(max(8, 1.1 * len(cols)), 3.2 * len(conditions)),
                              squeeze=False)
-    names = [v for v in ("expert",) + VARIANTS if summary["results"].get(v)]
+    names = [v for v in ("expert", *variants) if summary["results"].get(v)]
     w = 0.8 / max(1, len(names))
     for ax, cond in zip(axes[:, 0], conditions):
         x = np.arange(len(cols))
@@ -336,8 +342,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/bench-sim"))
     ap.add_argument("--data", type=Path, default=None, help="LeRobot dataset (default <out>/data, generated)")
     ap.add_argument("--demos", type=int, default=50, help="demos per task when generating the data")
-    ap.add_argument("--tasks", default="reach-v3,push-v3,pick-place-v3,door-open-v3,drawer-open-v3,drawer-close-v3,"
-                    "button-press-topdown-v3,button-press-v3,window-open-v3,window-close-v3")
+    ap.add_argument("--tasks", default=DEFAULT_TASKS)
     ap.add_argument("--seeds", default="0,1,2")
     # 6000 at batch 32: the wall time 3000 steps took before the fast preset's DiT took 4 actions a token and its LM
     # 2 layers (~1.6x the samples/s); 3000 was where vanilla's held-out flow loss flattened on that preset

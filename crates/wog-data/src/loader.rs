@@ -274,7 +274,8 @@ impl Loader {
         let action_dim = sources
             .iter()
             .find(|s| s.has_actions)
-            .and_then(|s| s.dataset.column(&s.spec.action_key).map(|c| s.transform.out_dim(c.dim)));
+            .and_then(|s| s.dataset.column(&s.spec.action_key).map(|c| s.transform.out_dim(c.dim)))
+            .or_else(|| sources.iter().find_map(|s| s.spec.action_dim));
         let shared = Arc::new(Shared { sources, probs, cumulative, cfg, action_dim });
         Ok(Self {
             shared,

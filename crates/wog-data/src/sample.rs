@@ -37,6 +37,10 @@ pub struct SampleSpec {
     /// the proprioception pi0 / SmolVLA take), normalised with the dataset's stats of it in `norm`'s mode.
     /// None: the policy sees RGB only (the paper's setting).
     pub state_key: Option<String>,
+    /// Width of the masked zero actions of action-free samples when no source of the mixture has actions (a
+    /// mixture of videos only: condition-space diagnostics, or the condition loss alone). With a labelled
+    /// source its action width is used.
+    pub action_dim: Option<usize>,
 }
 
 impl Default for SampleSpec {
@@ -52,6 +56,7 @@ impl Default for SampleSpec {
             decode_future: true,
             decode_current: true,
             state_key: None,
+            action_dim: None,
         }
     }
 }

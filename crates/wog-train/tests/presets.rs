@@ -368,5 +368,32 @@ fn action_free_metaworld_videos_carry_no_action_loss_and_the_mixture_trains() {
     assert!(r.losses.iter().all(|l| l.is_finite()), "{:?}", r.losses);
     let (p, np) = changed(&before, &t, "predictor.");
     assert!(p > np / 2, "stage II trains the predictor on the mixture ({p} of {np})");
+
+    // Videos alone (the condition-space diagnostics on held-out videos): no source gives an action width, so
+    // the run is refused unless `data.sample.action_dim` names the head's; then every action is a masked zero.
+    let only = dir.join("videos-only.toml");
+    std::fs::write(
+        &only,
+        "name = \"videos\"\nmode = \"weights\"\n\n[[datasets]]\nname = \"videos\"\npath = \"action_free\"\nhas_actions = false\nweight = 1.0\n",
+    )
+    .unwrap();
+    let mut sets = data(&only);
+    sets.push(format!("run.init_from=\"{}\"", dir.join("stage1").display()));
+    let as_str = |v: &[String]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let refs = as_str(&sets);
+    let refs: Vec<&str> = refs.iter().map(String::as_str).collect();
+    let e = wog_train::Trainer::new(preset("human/v-stage2", &dir.join("only"), &refs), false).err().unwrap();
+    assert!(e.to_string().contains("expects [16, 4]"), "{e}");
+    sets.push("data.sample.action_dim=4".into());
+    let refs = as_str(&sets);
+    let refs: Vec<&str> = refs.iter().map(String::as_str).collect();
+    let cfg = preset("human/v-stage2", &dir.join("only"), &refs);
+    let mut src = wog_train::data::open_source(&cfg.data, 0, 8, None).unwrap();
+    let b = src.next_batch(8).unwrap();
+    assert_eq!((b.action_dim, b.has_actions.iter().sum::<f32>()), (4, 0.0));
+    assert!(b.actions.iter().all(|&a| a == 0.0) && b.action_mask.iter().all(|&m| m == 0.0));
+    drop(src);
+    let r = wog_train::Trainer::new(cfg, false).unwrap().run().unwrap();
+    assert!(r.losses.iter().all(|l| l.is_finite()), "{:?}", r.losses);
     let _ = std::fs::remove_dir_all(&dir);
 }
