@@ -83,3 +83,33 @@ def test_run_jobs_reports_progress_while_jobs_run(capsys, monkeypatch):
     assert got == {"a": 1, "b": 2}
     out = capsys.readouterr().out
     assert "a: step 5/10  (0/2 done)" in out, out
+
+
+def test_low_label_tables_report_its_own_variants_and_differences():
+    import bench_lowlabel
+
+    tasks = ["reach-v3", "push-v3"]
+    summary = {
+        "seeds": [0], "eval_episodes": 2, "train_seconds": {"vanilla": [60.0], "wog-videos": [120.0]},
+        "results": {"expert": [result({"reach-v3": 1.0, "push-v3": 1.0})],
+                    "vanilla": [result({"reach-v3": 0.0, "push-v3": 0.5})],
+                    "wog-videos": [result({"reach-v3": 1.0, "push-v3": 0.5})]},
+    }
+    pairs = tuple(p for p in bench_lowlabel.PAIRS if set(p) <= {"vanilla", "wog-videos"})
+    md = bench_sim.tables(summary, tasks, ["none"], ("vanilla", "wog-videos"), pairs)
+    assert "| wog-videos | 100 | 50 | **75.0** |" in md
+    # Episode for episode, WoG + videos solves reach where vanilla fails: +50 points on the suite.
+    assert "| wog-videos − vanilla | +50.0 [" in md
+    assert "no-cotrain" not in md
+
+
+def test_low_label_mixture_masks_the_videos_actions(tmp_path):
+    import tomllib
+
+    import bench_lowlabel
+
+    p = bench_lowlabel.mixture(tmp_path / "m.toml", "mix", [("demos", tmp_path / "a", 0.5, True),
+                                                          ("videos", tmp_path / "b", 0.5, False)])
+    m = tomllib.loads(p.read_text())
+    assert m["mode"] == "weights"
+    assert [(d["name"], d.get("has_actions", True)) for d in m["datasets"]] == [("demos", True), ("videos", False)]
