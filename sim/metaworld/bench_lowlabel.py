@@ -77,24 +77,6 @@ def generate(out: Path, episodes: int, seed: int, shift: str, action_free: bool,
     bs.run(cmd + (["--action-free"] if action_free else []), env={"MUJOCO_GL": "egl"})
 
 
-def diagnostics(wog: str, ckpt: Path, heldout_mix: Path, out: Path, batches: int) -> dict:
-    """Condition-space diagnostics on held-out action-free videos: per-query cosine of the predicted O^c against
-    the frozen future encoder's, and the cosine of the held-out set's mean O^c (the constant predictor's floor)."""
-    if out.exists():
-        return json.loads(out.read_text())
-    policy = ckpt / "checkpoints" / (ckpt / "checkpoints" / "latest").read_text().strip() / "policy.toml"
-    cmd = [wog, "train", "--config", "configs/train/metaworld/wog-stage1.toml", "--eval-only"]
-    for s in (f'run.init_from="{ckpt}"', f'model="{policy}"', f'data.mixture="{heldout_mix}"',
-              "data.held_out_every=2", "data.sample.action_dim=4", f"run.eval_batches={batches}", f'run.out_dir="{out.parent / "diag-tmp"}"'):
-        cmd += ["--set", s]
-    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=dict(os.environ, RUST_LOG="warn"))
-    if r.returncode != 0:
-        raise SystemExit(f"error: diagnostics of {ckpt} failed:\n{r.stderr[-2000:]}")
-    m = json.loads(r.stdout.strip().splitlines()[-1])
-    out.write_text(json.dumps(m))
-    return m
-
-
 def diagnostics_table(rows: dict[str, list[dict]]) -> str:
     lines = ["", "Condition space on held-out action-free videos (2 per task: every 2nd of 4 on MT1 seed 3, the videos' view; `wog train "
              "--eval-only`), mean over seeds: the per-query cosine between the predicted O^c (from the VLM's hidden "
@@ -212,8 +194,9 @@ def main() -> None:
         for name in sorted({PLAN[v][0] for v in variants} - {None}) + [v for v in variants if v != "vanilla"]:
             ck = out / f"seed{seed}" / name
             if (ck / "checkpoints" / "latest").exists():
-                rows.setdefault(name, []).append(diagnostics(wog, ck, heldout_mix, ck / "diag-videos.json",
-                                                             args.diag_batches))
+                # Videos only: no source gives the action width of their masked zero actions, the head's is 4.
+                rows.setdefault(name, []).append(bs.offline(wog, ck, heldout_mix, ck / "diag-videos.json",
+                                                            args.diag_batches, ("data.sample.action_dim=4",)))
     summary = {"seeds": seeds, "steps": args.steps, "eval_episodes": args.eval_episodes, "tasks": tasks,
                "conditions": conditions, "train_seconds": train_s, "results": results, "diagnostics": rows,
                "data": {"labelled_per_task": args.labelled, "videos_per_task": args.videos,

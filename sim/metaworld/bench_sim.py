@@ -83,8 +83,7 @@ def train(wog: str, preset: str, out: Path, steps: int, seed: int, data: Path, e
     if (out / "checkpoints" / "latest").exists():
         log(f"  {out} exists, kept")
         return json.loads((out / "bench_train.json").read_text())["seconds"] if (out / "bench_train.json").exists() else 0.0
-    source = f'data.mixture="{data}"' if data.suffix == ".toml" else f'data.dataset="{data}"'
-    sets = [f"run.steps={steps}", f"run.seed={seed}", f'run.out_dir="{out}"', source, *extra]
+    sets = [f"run.steps={steps}", f"run.seed={seed}", f'run.out_dir="{out}"', data_source(data), *extra]
     if threads:
         sets.append(f"run.threads={threads}")
     cmd = [wog, "train", "--config", f"configs/train/metaworld/{preset}.toml"]
@@ -123,17 +122,23 @@ def evaluate(wog: str, ckpt: Path | None, out: Path, args) -> dict:
     return json.loads((out / "results.json").read_text())
 
 
-def offline(wog: str, ckpt: Path, data: Path, out: Path, batches: int) -> dict:
-    """Held-out losses of one checkpoint on `data` (`wog train --eval-only`): flow loss from z, flow loss with the
-    true future conditions O^c (stage I's upper bound), per-query cosine of the predicted O^c."""
+def data_source(data: Path) -> str:
+    """The `--set` that trains or evaluates on `data`: a LeRobot dataset, or a mixture `.toml`."""
+    return f'data.mixture="{data}"' if data.suffix == ".toml" else f'data.dataset="{data}"'
+
+
+def offline(wog: str, ckpt: Path, data: Path, out: Path, batches: int, extra: tuple[str, ...] = ()) -> dict:
+    """Held-out losses of one checkpoint on `data` (a dataset or a mixture `.toml`; `wog train --eval-only`, every
+    2nd episode): flow loss from z, flow loss with the true future conditions O^c (stage I's upper bound),
+    per-query cosine of the predicted O^c and the constant predictor's."""
     if out.exists():
         return json.loads(out.read_text())
     cmd = [wog, "train", "--config", "configs/train/metaworld/wog-stage1.toml", "--eval-only"]
     policy = ckpt / "policy.toml"  # a checkpoint folder, or a run whose checkpoints/latest names one
     if not policy.exists():
         policy = ckpt / "checkpoints" / (ckpt / "checkpoints" / "latest").read_text().strip() / "policy.toml"
-    for s in (f'run.init_from="{ckpt}"', f'model="{policy}"', f'data.dataset="{data}"', "data.held_out_every=2",
-              f"run.eval_batches={batches}", f'run.out_dir="{out.parent / "offline-tmp"}"'):
+    for s in (f'run.init_from="{ckpt}"', f'model="{policy}"', data_source(data), "data.held_out_every=2",
+              f"run.eval_batches={batches}", f'run.out_dir="{out.parent / "offline-tmp"}"', *extra):
         cmd += ["--set", s]
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=dict(os.environ, RUST_LOG="warn"))
     if r.returncode != 0:
