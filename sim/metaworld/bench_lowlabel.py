@@ -116,15 +116,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--diag-batches", type=int, default=10)
     args = ap.parse_args()
-    wog = args.wog or str(Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "debug" / "wog")
-    out = (args.out if args.out.is_absolute() else ROOT / args.out).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    conditions = [c.strip() for c in args.shifts.split(",") if c.strip()]
-    seeds = [int(s) for s in args.seeds.split(",")]
-    variants = [v.strip() for v in args.variants.split(",")]
-    if bad := [v for v in variants if v not in VARIANTS]:
-        raise SystemExit(f"error: --variants: unknown {bad}, expected some of {VARIANTS}")
+    wog, out, tasks, conditions, seeds, variants = bs.parse_common(args, VARIANTS)
 
     data = {"labelled": out / "data" / "labelled", "videos": out / "data" / "videos",
             "annotated": out / "data" / "annotated", "heldout": out / "data" / "videos-heldout"}

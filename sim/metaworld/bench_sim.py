@@ -342,6 +342,19 @@ def bar_chart(summary: dict, tasks: list[str], conditions: list[str], path: Path
     fig.savefig(path, dpi=110)
 
 
+def parse_common(args, known: tuple[str, ...]) -> tuple[str, Path, list[str], list[str], list[int], list[str]]:
+    """The options every comparison shares: the wog binary, the out folder (created), tasks, visual conditions,
+    seeds and variants (each one of `known`)."""
+    wog = args.wog or str(Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "debug" / "wog")
+    out = (args.out if args.out.is_absolute() else ROOT / args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    split = lambda text: [x.strip() for x in text.split(",") if x.strip()]
+    variants = split(args.variants)
+    if bad := [v for v in variants if v not in known]:
+        raise SystemExit(f"error: --variants: unknown {bad}, expected some of {known}")
+    return wog, out, split(args.tasks), split(args.shifts), [int(s) for s in split(args.seeds)], variants
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("runs/bench-sim"))
@@ -369,17 +382,9 @@ def main() -> None:
                     help="scale of the flow's initial noise when serving (default: the checkpoint's, 1; 0 = deterministic)")
     ap.add_argument("--threads", type=int, default=1, help="libtorch threads per training run and per server")
     args = ap.parse_args()
-    wog = args.wog or str(Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "debug" / "wog")
-    out = args.out if args.out.is_absolute() else ROOT / args.out
-    out.mkdir(parents=True, exist_ok=True)
+    wog, out, tasks, conditions, seeds, variants = parse_common(args, VARIANTS)
     data = args.data or out / "data"
     data = data if data.is_absolute() else ROOT / data
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    conditions = [c.strip() for c in args.shifts.split(",") if c.strip()]
-    seeds = [int(s) for s in args.seeds.split(",")]
-    variants = [v.strip() for v in args.variants.split(",")]
-    if bad := [v for v in variants if v not in VARIANTS]:
-        raise SystemExit(f"error: --variants: unknown {bad}, expected some of {VARIANTS}")
 
     if not (data / "meta" / "info.json").exists():
         log(f"demonstrations: {len(tasks)} tasks x {args.demos} -> {data}")
