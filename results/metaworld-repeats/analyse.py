@@ -1,11 +1,16 @@
-import sys, json
-sys.path.insert(0, '/work/main/sim/metaworld')
-import stats
+"""The repeated-diffusion / EMA probes against the comparison's vanilla (results/metaworld-10x20-fast2), paired on
+the same 50 held-out layouts per seed: `.venvs/sim/bin/python results/metaworld-repeats/analyse.py`."""
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / 'sim/metaworld'))
+import stats  # noqa: E402
 T = "reach-v3,push-v3,pick-place-v3,door-open-v3,drawer-open-v3,drawer-close-v3,button-press-topdown-v3,button-press-v3,window-open-v3,window-close-v3".split(',')
 def load(p): return stats.outcomes(json.load(open(p)), 'none', T)
-from pathlib import Path
 R = str(Path(__file__).resolve().parent)
-base = {0: load('/work/bench/p4/seed0/vanilla/eval/results.json'), 1: load('/work/bench/p4/seed1/vanilla/eval/results.json')}
+base = {s: load(ROOT / f'results/metaworld-10x20-fast2/seed{s}/vanilla/results.json') for s in (0, 1)}
 runs = {}
 for name, seeds in [('rep4', [0]), ('rep8', [0, 1])]:
     for w in ('raw', 'ema'):
