@@ -40,9 +40,10 @@ import stats  # noqa: E402
 ROOT = Path(__file__).resolve().parents[2]
 SIM_PY = sys.executable
 VARIANTS = ("vanilla", "wog", "no-cotrain")
-# The paired differences the tables report, (a, b) for a − b.
+# The 10-task suite (tasks.toml), the default of every comparison.
 DEFAULT_TASKS = ("reach-v3,push-v3,pick-place-v3,door-open-v3,drawer-open-v3,drawer-close-v3,"
                  "button-press-topdown-v3,button-press-v3,window-open-v3,window-close-v3")
+# The paired differences the tables report, (a, b) for a − b.
 PAIRS = (("wog", "vanilla"), ("no-cotrain", "vanilla"), ("wog", "no-cotrain"))
 
 
