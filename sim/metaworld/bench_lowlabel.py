@@ -137,9 +137,10 @@ def main() -> None:
         "labelled": data["labelled"],
         "mix-videos": mixture(out / "mix-videos.toml", "labelled+videos",
                               [("demos", data["labelled"], 1 - w, True), ("videos", data["videos"], w, False)]),
-        "mix-va": mixture(out / "mix-va.toml", "labelled+annotated",
-                          [("demos", data["labelled"], 0.5, True), ("annotated", data["annotated"], 0.5, True)]),
     }
+    if "wog-va" in variants:
+        sources["mix-va"] = mixture(out / "mix-va.toml", "labelled+annotated",
+                                    [("demos", data["labelled"], 0.5, True), ("annotated", data["annotated"], 0.5, True)])
     heldout_mix = mixture(out / "mix-heldout.toml", "held-out videos", [("videos", data["heldout"], 1.0, False)])
 
     half = max(1, args.steps // 2)

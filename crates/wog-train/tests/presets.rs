@@ -379,14 +379,11 @@ fn action_free_metaworld_videos_carry_no_action_loss_and_the_mixture_trains() {
     .unwrap();
     let mut sets = data(&only);
     sets.push(format!("run.init_from=\"{}\"", dir.join("stage1").display()));
-    let as_str = |v: &[String]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
-    let refs = as_str(&sets);
-    let refs: Vec<&str> = refs.iter().map(String::as_str).collect();
+    let refs: Vec<&str> = sets.iter().map(String::as_str).collect();
     let e = wog_train::Trainer::new(preset("human/v-stage2", &dir.join("only"), &refs), false).err().unwrap();
     assert!(e.to_string().contains("expects [16, 4]"), "{e}");
     sets.push("data.sample.action_dim=4".into());
-    let refs = as_str(&sets);
-    let refs: Vec<&str> = refs.iter().map(String::as_str).collect();
+    let refs: Vec<&str> = sets.iter().map(String::as_str).collect();
     let cfg = preset("human/v-stage2", &dir.join("only"), &refs);
     let mut src = wog_train::data::open_source(&cfg.data, 0, 8, None).unwrap();
     let b = src.next_batch(8).unwrap();
