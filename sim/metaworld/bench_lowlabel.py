@@ -169,7 +169,8 @@ def main() -> None:
                for v in variants}
 
     eval_args = argparse.Namespace(tasks=args.tasks, eval_episodes=args.eval_episodes, shifts=args.shifts,
-                                   videos=args.eval_videos, threads=th, sample_noise=None)
+                                   videos=args.eval_videos, threads=th, sample_noise=None,
+                                   view=bs.data_view(data["labelled"]))
     evals: dict[str, tuple[list[str], callable]] = {}
     for seed in seeds:
         for v in variants:

@@ -62,7 +62,7 @@ def run_policy_episode(env, client, instruction, layout, execute, send_env_state
     img, obs = env.reset(layout)
     frames = [img] if record else []
     plan: list[np.ndarray] = []
-    success, steps, queries, infer_s = False, 0, 0, 0.0
+    success, steps, queries, infer_s, closest = False, 0, 0, 0.0, np.inf
     while steps < env.max_steps:
         if not plan:
             req = {
@@ -84,6 +84,7 @@ def run_policy_episode(env, client, instruction, layout, execute, send_env_state
             plan = [np.clip(a, -1.0, 1.0).astype(np.float32) for a in actions[:execute]]
         obs, _, _, truncated, info = env.step(plan.pop(0))
         steps += 1
+        closest = min(closest, float(info.get("obj_to_target", np.inf)))
         if info.get("success", 0.0) > 0.5:
             success = True
         if success or truncated:
@@ -94,16 +95,27 @@ def run_policy_episode(env, client, instruction, layout, execute, send_env_state
             img = env.render()
             if record:
                 frames.append(img)
-    return {"success": success, "steps": steps, "queries": queries, "infer_s": infer_s, "frames": frames}
+    return {"success": success, "steps": steps, "queries": queries, "infer_s": infer_s, "frames": frames,
+            **end_state(obs, closest)}
+
+
+def end_state(obs: np.ndarray, closest: float) -> dict:
+    """Where an episode ended: the closest distance Meta-World measured to the target over the episode (its
+    `obj_to_target`: the hand for reach, the object for push / pick-place, the handle etc. otherwise; metres), and
+    the final hand, object and goal positions (world frame, metres) — what a failure analysis needs."""
+    return {"closest": round(closest, 4) if np.isfinite(closest) else None,
+            "final": {"hand": np.round(obs[0:3], 4).tolist(), "object": np.round(obs[4:7], 4).tolist(),
+                      "goal": np.round(obs[36:39], 4).tolist()}}
 
 
 def run_expert_episode(env, policy, layout, record) -> dict:
     img, obs = env.reset(layout)
     frames = [img] if record else []
-    success, steps = False, 0
+    success, steps, closest = False, 0, np.inf
     while steps < env.max_steps:
         obs, _, _, truncated, info = env.step(np.clip(policy.get_action(obs), -1.0, 1.0))
         steps += 1
+        closest = min(closest, float(info.get("obj_to_target", np.inf)))
         if record:
             frames.append(env.render())
         if info.get("success", 0.0) > 0.5:
@@ -111,7 +123,7 @@ def run_expert_episode(env, policy, layout, record) -> dict:
             break
         if truncated:
             break
-    return {"success": success, "steps": steps, "queries": 0, "infer_s": 0.0, "frames": frames}
+    return {"success": success, "steps": steps, "queries": 0, "infer_s": 0.0, "frames": frames, **end_state(obs, closest)}
 
 
 def markdown(results: dict, tasks: list[str], title: str) -> str:
@@ -146,6 +158,8 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=10, help="episodes per task (layout i mod 50)")
     ap.add_argument("--seed", type=int, default=simlib.EVAL_SEED, help="MT1 seed of the held-out layouts (default 1)")
     ap.add_argument("--execute", type=int, default=8, help="actions executed per chunk before re-planning")
+    ap.add_argument("--view", default=simlib.DEFAULT_VIEW, choices=sorted(simlib.VIEWS),
+                    help="the part of the camera frame the policy sees: the view its demonstrations were recorded with")
     ap.add_argument("--shifts", default="none", help="comma list of conditions: none, lighting, table, camera, a+b, or 'all'")
     ap.add_argument("--lighting", action="store_true", help="add the lighting shift to every condition")
     ap.add_argument("--table-color", action="store_true", help="add the table/background colour shift to every condition")
@@ -188,6 +202,7 @@ def main(argv=None) -> int:
         "policy": policy_name,
         "server_metadata": {str(k): (v if isinstance(v, (str, int, float, bool, list, dict, type(None))) else str(v)) for k, v in metadata.items()},
         "seed": args.seed,
+        "view": args.view,
         "episodes_per_task": args.episodes,
         "expert": args.expert,
         "execute": 1 if args.expert else args.execute,
@@ -198,13 +213,13 @@ def main(argv=None) -> int:
     for cname, shift in shifts.items():
         cres = {"tasks": {}}
         for task, instruction in tasks:
-            env = simlib.EpisodeEnv(task, shift=shift)
+            env = simlib.EpisodeEnv(task, shift=shift, view_name=args.view)
             if args.max_steps is not None:
                 env.max_steps = min(env.max_steps, args.max_steps)
             results["max_steps"] = env.max_steps
             expert = simlib.expert_policy(task) if args.expert else None
             lays = simlib.layouts(task, args.seed)
-            succ, steps, videos, t0, queries, infer_s = [], [], [], time.perf_counter(), 0, 0.0
+            succ, steps, ends, videos, t0, queries, infer_s = [], [], [], [], time.perf_counter(), 0, 0.0
             for i in range(args.episodes):
                 record = i < args.videos
                 if args.expert:
@@ -214,6 +229,7 @@ def main(argv=None) -> int:
                                             record, privileged=privileged)
                 succ.append(ep["success"])
                 steps.append(ep["steps"])
+                ends.append({"closest": ep["closest"], **ep["final"]})
                 queries += ep["queries"]
                 infer_s += ep["infer_s"]
                 if record:
@@ -229,6 +245,7 @@ def main(argv=None) -> int:
                 "rate": k / n,
                 "ci95": list(simlib.wilson_interval(k, n)),
                 "per_episode": [bool(s) for s in succ],
+                "per_episode_end": ends,
                 "steps_mean": float(np.mean(steps)),
                 "queries": queries,
                 "round_trip_ms_mean": round(1000 * infer_s / queries, 3) if queries else None,

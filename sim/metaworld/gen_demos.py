@@ -17,7 +17,7 @@ layouts are drawn from further seeds --seed + 1000, + 2000, ... (never the eval 
 which (seed, layout) every episode came from is recorded in expert_success.json.
 
 Dataset features (fps 80, Meta-World's control rate):
-  observation.image               video 128x128x3, corner4 camera rotated 180 deg, no shadows
+  observation.image               video 128x128x3, corner4 camera rotated 180 deg (--view: its window), no shadows
   observation.state               float32 [4]  hand xyz + gripper opening (obs[:4]) -- the policy input
   observation.environment_state   float32 [39] full Meta-World observation (privileged; analysis only)
   action                          float32 [4]  xyz delta + gripper effort, clipped to [-1, 1]
@@ -128,10 +128,10 @@ def generate_task(job) -> tuple[dict, list[dict]]:
 
     Picklable in and out, so that --workers can run tasks in separate processes.
     """
-    task, instruction, episodes, train_seed, eval_seed, max_attempts, hold, progress, shift = job
+    task, instruction, episodes, train_seed, eval_seed, max_attempts, hold, progress, shift, view_name = job
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
     t0 = time.perf_counter()
-    env = simlib.EpisodeEnv(task, shift=simlib.VisualShift.parse(shift))
+    env = simlib.EpisodeEnv(task, shift=simlib.VisualShift.parse(shift), view_name=view_name)
     policy = simlib.expert_policy(task)
     kept, tried, frames, render_s = [], 0, 0, 0.0
     sources, failures = [], []
@@ -193,6 +193,8 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=1, help="tasks generated in parallel processes (default 1)")
     ap.add_argument("--action-free", action="store_true",
                     help="write action-free videos: no action or observation.state feature (has_actions = false)")
+    ap.add_argument("--view", default=simlib.DEFAULT_VIEW, choices=sorted(simlib.VIEWS),
+                    help="the part of the camera frame recorded (simlib.VIEWS); eval.py must use the same")
     ap.add_argument("--shift", default="none", help="visual shift of the recording: none, lighting, table, camera, a+b")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
@@ -224,6 +226,7 @@ def main(argv=None) -> int:
         "eval_seed": args.eval_seed,
         "episodes_per_task": args.episodes,
         "camera": simlib.CAMERA,
+        "view": args.view,
         "image_size": simlib.IMAGE_SIZE,
         "fps": simlib.FPS,
         "action_free": args.action_free,
@@ -233,7 +236,7 @@ def main(argv=None) -> int:
     writer_features = features(args.action_free)
     t_all = time.perf_counter()
     jobs = [
-        (task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, args.hold, not args.no_progress, shift)
+        (task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, args.hold, not args.no_progress, shift, args.view)
         for task, instr in tasks
     ]
     if args.workers > 1:

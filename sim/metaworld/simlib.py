@@ -6,7 +6,9 @@ Conventions (one place, so demos and evaluation cannot drift apart):
 - Layouts: `metaworld.MT1(task, seed=S).train_tasks` gives 50 object/goal layouts per seed.
   Training demos use seed 0 (TRAIN_SEED), evaluation uses seed 1 (EVAL_SEED); the two sets differ.
 - Camera: `corner4`, 128x128 RGB, rotated 180 degrees (img[::-1, ::-1]) because Meta-World's
-  corner cameras render upside down. Shadows, reflections and MSAA are off (~7 ms/frame on
+  corner cameras render upside down. The view (VIEWS) is the part of the camera's frame that becomes
+  the 128 px image: `full`, or `workspace`, a square window over where hands, objects and goals of the
+  ten tasks appear (rendered larger and cut, so it stays pixel-exact: no resampling). Shadows, reflections and MSAA are off (~7 ms/frame on
   llvmpipe instead of 150+ ms with the 4096^2 shadow map and 4x MSAA).
 - State: `observation.state` is the 4-D proprioceptive vector obs[:4] = hand xyz + gripper
   opening (what LeRobot's Meta-World env calls agent_pos); the full 39-D Meta-World observation
@@ -37,6 +39,7 @@ TRAIN_SEED = 0
 EVAL_SEED = 1
 CAMERA = "corner4"
 IMAGE_SIZE = 128
+DEFAULT_VIEW = "full"
 FPS = 80
 STATE_DIM = 4
 ENV_STATE_DIM = 39
@@ -221,13 +224,41 @@ def apply_visual_shift(model, shift: VisualShift, defaults: dict, camera: str = 
 # Rendering
 
 
+@dataclass(frozen=True)
+class View:
+    """The square window of the (rotated) camera frame that becomes the image, in fractions of the frame."""
+
+    name: str
+    x0: float
+    y0: float
+    side: float
+
+
+# `workspace`: the projections of hand, object and goal positions over expert episodes of all ten tasks on
+# train and eval layouts (4 each) fall in u 0.30-0.83, v 0.28-0.70 of the corner4 frame; the window adds a
+# margin of >= 0.06 each side. The image then spans 1.52x fewer metres a pixel: a 4 px puck becomes 6 px.
+VIEWS = {
+    "full": View("full", 0.0, 0.0, 1.0),
+    "workspace": View("workspace", 0.238, 0.160, 0.656),
+}
+
+
+def view(name: str) -> View:
+    try:
+        return VIEWS[name]
+    except KeyError:
+        raise SimError(f"view {name!r}: expected one of {', '.join(VIEWS)}") from None
+
+
 class CameraRenderer:
     """Fast offscreen renderer of one camera: no shadows, no reflections, no MSAA.
 
-    render(data) -> [H, W, 3] uint8, rotated 180 degrees (the corner cameras render upside down).
+    render(data) -> [size, size, 3] uint8, rotated 180 degrees (the corner cameras render upside down). A view other
+    than `full` renders the frame at size / view.side and cuts the view's window out of it.
     """
 
-    def __init__(self, model, camera: str = CAMERA, size: int = IMAGE_SIZE, rotate: bool = True):
+    def __init__(self, model, camera: str = CAMERA, size: int = IMAGE_SIZE, rotate: bool = True,
+                 view_name: str = DEFAULT_VIEW):
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
             raise SimError(f"camera {camera!r}: not in the model")
         # MSAA and the shadow map are allocated when the GL context is made: set them first.
@@ -236,7 +267,16 @@ class CameraRenderer:
         self.camera = camera
         self.rotate = rotate
         self.size = size
-        self._r = mujoco.Renderer(model, height=size, width=size)
+        v = view(view_name)
+        self.view = v
+        full = size if v.side == 1.0 else int(round(size / v.side))
+        self._x0, self._y0 = int(round(v.x0 * full)), int(round(v.y0 * full))
+        if self._x0 + size > full or self._y0 + size > full:
+            raise SimError(f"view {v.name!r}: window leaves the frame")
+        # The offscreen buffer must hold the larger frame (Meta-World's model asks for 640 x 480 at most).
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, full)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, full)
+        self._r = mujoco.Renderer(model, height=full, width=full)
 
     @property
     def scene_flags(self):
@@ -250,6 +290,7 @@ class CameraRenderer:
         img = self._r.render()
         if self.rotate:
             img = img[::-1, ::-1]
+        img = img[self._y0:self._y0 + self.size, self._x0:self._x0 + self.size]
         return np.ascontiguousarray(img)
 
     def close(self) -> None:
@@ -259,12 +300,13 @@ class CameraRenderer:
 class EpisodeEnv:
     """One task's env + renderer; reset(layout) gives the first (image, obs)."""
 
-    def __init__(self, task: str, size: int = IMAGE_SIZE, shift: VisualShift = VisualShift()):
+    def __init__(self, task: str, size: int = IMAGE_SIZE, shift: VisualShift = VisualShift(),
+                 view_name: str = DEFAULT_VIEW):
         self.task = task
         self.env = make_env(task)
         self.shift = shift
         self.max_steps = int(self.env.max_path_length)
-        self.renderer = CameraRenderer(self.env.model, size=size)
+        self.renderer = CameraRenderer(self.env.model, size=size, view_name=view_name)
         self._visual_defaults = save_visuals(self.env.model)
 
     def reset(self, layout_task) -> tuple[np.ndarray, np.ndarray]:

@@ -160,6 +160,27 @@ def test_render_settings_and_rotation():
     env.close()
 
 
+def test_workspace_view_is_a_pixel_exact_window_of_the_larger_frame():
+    env = simlib.make_env("push-v3")
+    env.set_task(simlib.layouts("push-v3", simlib.EVAL_SEED)[0])
+    env.reset()
+    v = simlib.VIEWS["workspace"]
+    ws = simlib.CameraRenderer(env.model, view_name="workspace")
+    img = ws.render(env.data)
+    full_px = int(round(128 / v.side))
+    big = simlib.CameraRenderer(env.model, size=full_px, view_name="full").render(env.data)
+    x0, y0 = int(round(v.x0 * full_px)), int(round(v.y0 * full_px))
+    assert img.shape == (128, 128, 3)
+    np.testing.assert_array_equal(img, big[y0:y0 + 128, x0:x0 + 128])
+    # ... and it is not the full view at the same size.
+    full = simlib.CameraRenderer(env.model, view_name="full").render(env.data)
+    assert not np.array_equal(img, full)
+    with pytest.raises(simlib.SimError):
+        simlib.view("fisheye")
+    ws.close()
+    env.close()
+
+
 def test_train_and_eval_layouts_differ():
     a = np.stack([simlib.layout_vec(t) for t in simlib.layouts("reach-v3", simlib.TRAIN_SEED)])
     b = np.stack([simlib.layout_vec(t) for t in simlib.layouts("reach-v3", simlib.EVAL_SEED)])
