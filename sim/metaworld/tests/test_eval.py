@@ -63,6 +63,10 @@ def test_eval_expert_server_succeeds_through_the_wire(server, tmp_path):
         t = r["conditions"][cond]["tasks"]["reach-v3"]
         assert t["successes"] == 1 and t["steps_mean"] < 200, (cond, t)
         assert t["queries"] == t["steps_mean"]
+        # Where it ended: within reach's 5 cm of the goal, and the recorded hand is that close to the recorded goal.
+        end = t["per_episode_end"][0]
+        assert end["closest"] <= 0.05
+        assert np.linalg.norm(np.subtract(end["hand"], end["goal"])) <= 0.05 + 1e-3
 
 
 def test_eval_expert_mode_matches_server_expert(tmp_path):
