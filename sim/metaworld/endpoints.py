@@ -33,6 +33,7 @@ GOAL_POINT = {"reach-v3": "hand", "push-v3": "object", "pick-place-v3": "object"
 def camera_frame(task: str) -> tuple[np.ndarray, np.ndarray, float]:
     """(position, rotation [3,3] with the camera's x right, y up, -z along the view, fovy in degrees) of corner4."""
     env = simlib.make_env(task)
+    env.set_task(simlib.layouts(task, simlib.EVAL_SEED)[0])
     env.reset()
     m, d = env.model, env.data
     cid = simlib.mujoco.mj_name2id(m, simlib.mujoco.mjtObj.mjOBJ_CAMERA, simlib.CAMERA)
@@ -101,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         closest = [e["closest"] for _, e in eps if e["closest"] is not None]
         cells = [task, f"{k}/{n}", f"{100 * np.median(closest):.1f}" if closest else "–"]
         if task in GOAL_POINT:
-            pos, rot, _ = camera_frame(task)
+            pos, rot, _ = camera_frame(task)  # fixed in the world: the camera does not move with the layout
             errs = [split_error(np.array(e[GOAL_POINT[task]]), np.array(e["goal"]), pos, rot) for s, e in eps if not s]
             cells += [f"{100 * np.median([a for a, _ in errs]):.1f}" if errs else "–",
                       f"{100 * np.median([b for _, b in errs]):.1f}" if errs else "–"]

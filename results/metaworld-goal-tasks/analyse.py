@@ -1,0 +1,42 @@
+"""The seventh session's goal-task probes (issue 12), each paired on the same 50 held-out layouts (MT1 seed 1, 5 per
+task) with the run it changes one thing of: `.venvs/sim/bin/python results/metaworld-goal-tasks/analyse.py`.
+The full view's runs are the sixth session's (results/metaworld-repeats/seed*-rep8, EMA weights); the earlier
+state-given head is the fourth session's (results/metaworld-budget/oracle-ada, 3000 steps, no repeats, no EMA)."""
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "sim/metaworld"))
+import bench_sim  # noqa: E402
+import stats  # noqa: E402
+
+T = bench_sim.DEFAULT_TASKS.split(",")
+HERE = Path(__file__).resolve().parent
+FULL = ROOT / "results/metaworld-repeats/seed0-rep8/results-ema.json"
+# (name, results.json, the run it is paired with)
+ROWS = [
+    ("full view, repeats 8 + EMA, 6000 steps", FULL, None),
+    ("workspace view, the same", HERE / "workspace-seed0/results.json", FULL),
+    ("workspace view, 12000 steps", HERE / "workspace-12k-seed0/results.json", HERE / "workspace-seed0/results.json"),
+    ("state-given head, 3000 steps (4th session)", ROOT / "results/metaworld-budget/oracle-ada/results.json", None),
+    ("state-given head, repeats 8 + EMA, 6000 steps", HERE / "oracle-rep8-seed0/results.json",
+     ROOT / "results/metaworld-budget/oracle-ada/results.json"),
+]
+
+
+def load(p):
+    return stats.outcomes(json.load(open(p)), "none", T)
+
+
+fmt = lambda t: f"{t[0]:.1f} [{t[1]:.1f}, {t[2]:.1f}]"
+fmtd = lambda t: f"{t[0]:+.1f} [{t[1]:+.1f}, {t[2]:+.1f}]"
+print("| run (seed 0) | success % [95 %] | " + " | ".join(t.removesuffix("-v3") for t in T) + " | paired − the row it changes |")
+print("|---" * (3 + len(T)) + "|")
+for name, p, ref in ROWS:
+    if not p.exists():
+        continue
+    x = load(p)
+    cells = [f"{100 * x[i].mean():.0f}" for i in range(len(T))]
+    d = fmtd(stats.paired_difference([x], [load(ref)])) if ref is not None else ""
+    print(f"| {name} | {fmt(stats.suite_interval([x]))} | " + " | ".join(cells) + f" | {d} |")
