@@ -43,9 +43,9 @@ def camera_frame(task: str) -> tuple[np.ndarray, np.ndarray, float]:
     return out
 
 
-def split_error(point: np.ndarray, goal: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> tuple[float, float]:
-    """|point - goal| split into (across the camera ray through the goal, along it), metres."""
-    ray = goal - pos
+def split_error(point: np.ndarray, goal: np.ndarray, cam_pos: np.ndarray) -> tuple[float, float]:
+    """|point - goal| split into (across the camera's ray through the goal, along it), metres."""
+    ray = goal - cam_pos
     ray /= np.linalg.norm(ray)
     e = point - goal
     along = float(abs(e @ ray))
@@ -102,8 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         closest = [e["closest"] for _, e in eps if e["closest"] is not None]
         cells = [task, f"{k}/{n}", f"{100 * np.median(closest):.1f}" if closest else "–"]
         if task in GOAL_POINT:
-            pos, rot, _ = camera_frame(task)  # fixed in the world: the camera does not move with the layout
-            errs = [split_error(np.array(e[GOAL_POINT[task]]), np.array(e["goal"]), pos, rot) for s, e in eps if not s]
+            pos, _, _ = camera_frame(task)  # fixed in the world: the camera does not move with the layout
+            errs = [split_error(np.array(e[GOAL_POINT[task]]), np.array(e["goal"]), pos) for s, e in eps if not s]
             cells += [f"{100 * np.median([a for a, _ in errs]):.1f}" if errs else "–",
                       f"{100 * np.median([b for _, b in errs]):.1f}" if errs else "–"]
             if args.depth_bound:
