@@ -6,8 +6,9 @@ Per task: successes, the median closest distance Meta-World measured to the targ
 (`obj_to_target`), and for the failed episodes the final error of the point that must reach the goal (the hand for
 reach, the object for push / pick-place) split in the `corner4` camera's frame into the part across the viewing ray
 (what the image shows: a pixel offset) and the part along it (depth, which one view shows only through size,
-occlusion and perspective cues). A policy that finds the goal in the image but not its depth fails with a small
-across-ray and a large along-ray error.
+occlusion and perspective cues) — a policy that finds the goal in the image but not its depth fails with a small
+across-ray and a large along-ray error —, and how far the puck moved and how far the hand
+ended from it (a policy that never fetches the object leaves it where it was).
 
 `--depth-bound` adds, per goal task, how often the best guess from the goal's pixel alone (the mean of the goals
 from 38 other layout seeds that project within half a pixel, at 128 px of the full view) lands within 5 cm:
@@ -95,8 +96,9 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             rows.setdefault(task, []).extend(zip(t["per_episode"], t["per_episode_end"]))
     print("| task | success | median closest to target, cm | failed: median error across the ray, cm | "
-          "failed: median error along the ray (depth), cm |" + (" pixel-only success bound |" if args.depth_bound else ""))
-    print("|---|---|---|---|---|" + ("---|" if args.depth_bound else ""))
+          "failed: median error along the ray (depth), cm | failed: median object moved, cm | "
+          "failed: median hand to object, cm |" + (" pixel-only success bound |" if args.depth_bound else ""))
+    print("|---|---|---|---|---|---|---|" + ("---|" if args.depth_bound else ""))
     for task, eps in rows.items():
         k, n = sum(s for s, _ in eps), len(eps)
         closest = [e["closest"] for _, e in eps if e["closest"] is not None]
@@ -104,13 +106,17 @@ def main(argv: list[str] | None = None) -> int:
         if task in GOAL_POINT:
             pos, _, _ = camera_frame(task)  # fixed in the world: the camera does not move with the layout
             errs = [split_error(np.array(e[GOAL_POINT[task]]), np.array(e["goal"]), pos) for s, e in eps if not s]
-            cells += [f"{100 * np.median([a for a, _ in errs]):.1f}" if errs else "–",
-                      f"{100 * np.median([b for _, b in errs]):.1f}" if errs else "–"]
+            failed = [e for s, e in eps if not s]
+            moved = [np.linalg.norm(np.subtract(e["object"], e["object_start"])) for e in failed if "object_start" in e]
+            reach = [np.linalg.norm(np.subtract(e["hand"], e["object"])) for e in failed]
+            med = lambda xs: f"{100 * np.median(xs):.1f}" if xs else "–"
+            cells += [med([a for a, _ in errs]), med([b for _, b in errs]),
+                      med(moved), med(reach)]
             if args.depth_bound:
                 b, m = depth_bound(task)
                 cells.append(f"{100 * b:.0f} % ({m} goals)")
         else:
-            cells += ["", ""] + ([""] if args.depth_bound else [])
+            cells += ["", "", "", ""] + ([""] if args.depth_bound else [])
         print("| " + " | ".join(cells) + " |")
     return 0
 

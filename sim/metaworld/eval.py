@@ -60,6 +60,7 @@ def run_policy_episode(env, client, instruction, layout, execute, send_env_state
     """One closed-loop episode. `privileged`: the server's policy takes the 39-D environment observation as its
     state (the privileged-state oracle, announced by metadata state_dim == 39): it goes out as observation/state."""
     img, obs = env.reset(layout)
+    first = obs
     frames = [img] if record else []
     plan: list[np.ndarray] = []
     success, steps, queries, infer_s, closest = False, 0, 0, 0.0, np.inf
@@ -96,20 +97,22 @@ def run_policy_episode(env, client, instruction, layout, execute, send_env_state
             if record:
                 frames.append(img)
     return {"success": success, "steps": steps, "queries": queries, "infer_s": infer_s, "frames": frames,
-            **end_state(obs, closest)}
+            **end_state(obs, closest, first)}
 
 
-def end_state(obs: np.ndarray, closest: float) -> dict:
+def end_state(obs: np.ndarray, closest: float, first: np.ndarray) -> dict:
     """Where an episode ended: the closest distance Meta-World measured to the target over the episode (its
-    `obj_to_target`: the hand for reach, the object for push / pick-place, the handle etc. otherwise; metres), and
-    the final hand, object and goal positions (world frame, metres) — what a failure analysis needs."""
+    `obj_to_target`: the hand for reach, the object for push / pick-place, the handle etc. otherwise; metres), the
+    final hand, object and goal positions and the object's start (world frame, metres; `first` is the reset's
+    observation) — what a failure analysis needs (sim/metaworld/endpoints.py)."""
     return {"closest": round(closest, 4) if np.isfinite(closest) else None,
             "final": {"hand": np.round(obs[0:3], 4).tolist(), "object": np.round(obs[4:7], 4).tolist(),
-                      "goal": np.round(obs[36:39], 4).tolist()}}
+                      "goal": np.round(obs[36:39], 4).tolist(), "object_start": np.round(first[4:7], 4).tolist()}}
 
 
 def run_expert_episode(env, policy, layout, record) -> dict:
     img, obs = env.reset(layout)
+    first = obs
     frames = [img] if record else []
     success, steps, closest = False, 0, np.inf
     while steps < env.max_steps:
@@ -123,7 +126,7 @@ def run_expert_episode(env, policy, layout, record) -> dict:
             break
         if truncated:
             break
-    return {"success": success, "steps": steps, "queries": 0, "infer_s": 0.0, "frames": frames, **end_state(obs, closest)}
+    return {"success": success, "steps": steps, "queries": 0, "infer_s": 0.0, "frames": frames, **end_state(obs, closest, first)}
 
 
 def markdown(results: dict, tasks: list[str], title: str) -> str:
@@ -158,6 +161,8 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=10, help="episodes per task (layout i mod 50)")
     ap.add_argument("--seed", type=int, default=simlib.EVAL_SEED, help="MT1 seed of the held-out layouts (default 1)")
     ap.add_argument("--execute", type=int, default=8, help="actions executed per chunk before re-planning")
+    ap.add_argument("--instruction", default=None,
+                    help="diagnostic: send this prompt for every task instead of its own (does the policy follow it?)")
     ap.add_argument("--view", default=simlib.DEFAULT_VIEW, choices=sorted(simlib.VIEWS),
                     help="the part of the camera frame the policy sees: the view its demonstrations were recorded with")
     ap.add_argument("--shifts", default="none", help="comma list of conditions: none, lighting, table, camera, a+b, or 'all'")
@@ -200,6 +205,7 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     results = {
         "policy": policy_name,
+        "instruction_override": args.instruction,
         "server_metadata": {str(k): (v if isinstance(v, (str, int, float, bool, list, dict, type(None))) else str(v)) for k, v in metadata.items()},
         "seed": args.seed,
         "view": args.view,
@@ -213,6 +219,7 @@ def main(argv=None) -> int:
     for cname, shift in shifts.items():
         cres = {"tasks": {}}
         for task, instruction in tasks:
+            instruction = args.instruction if args.instruction is not None else instruction
             env = simlib.EpisodeEnv(task, shift=shift, view_name=args.view)
             if args.max_steps is not None:
                 env.max_steps = min(env.max_steps, args.max_steps)

@@ -70,10 +70,15 @@ def test_eval_expert_server_succeeds_through_the_wire(server, tmp_path):
 
 
 def test_eval_expert_mode_matches_server_expert(tmp_path):
-    rc = mw_eval.main(["--expert", "--tasks", "reach-v3", "--episodes", "2", "--videos", "0", "--out", str(tmp_path)])
+    rc = mw_eval.main(["--expert", "--tasks", "reach-v3", "--episodes", "2", "--videos", "0", "--out", str(tmp_path),
+                       "--instruction", "Push the puck to a goal."])
     assert rc == 0
-    t = json.loads((tmp_path / "results.json").read_text())["conditions"]["none"]["tasks"]["reach-v3"]
+    r = json.loads((tmp_path / "results.json").read_text())
+    t = r["conditions"]["none"]["tasks"]["reach-v3"]
     assert t["successes"] == 2 and t["ci95"][1] == 1.0
+    # The prompt override is what the results say was sent; the episodes' ends carry the puck's start.
+    assert r["instruction_override"] == t["instruction"] == "Push the puck to a goal."
+    assert len(t["per_episode_end"][0]["object_start"]) == 3
 
 
 def test_bad_request_surfaces_as_client_error(server):
