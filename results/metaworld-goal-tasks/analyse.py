@@ -1,5 +1,6 @@
 """The seventh session's goal-task probes (issue 12), each paired on the same 50 held-out layouts (MT1 seed 1, 5 per
-task) with the run it changes one thing of: `.venvs/sim/bin/python results/metaworld-goal-tasks/analyse.py`.
+task) with the run it changes one thing of, then the same seed-0 checkpoints at 10 episodes per task (layouts 0-9,
+`ten-per-task/`): `.venvs/sim/bin/python results/metaworld-goal-tasks/analyse.py`.
 The full view's runs are the sixth session's (results/metaworld-repeats/seed*-rep8, EMA weights); the earlier
 state-given head is the fourth session's (results/metaworld-budget/oracle-ada, 3000 steps, no repeats, no EMA)."""
 import json
@@ -40,3 +41,17 @@ for name, p, ref in ROWS:
     cells = [f"{100 * x[i].mean():.0f}" for i in range(len(T))]
     d = fmtd(stats.paired_difference([x], [load(ref)])) if ref is not None else ""
     print(f"| {name} | {fmt(stats.suite_interval([x]))} | " + " | ".join(cells) + f" | {d} |")
+
+TEN = HERE / "ten-per-task"
+NAMES = {"full": "RGB, full view, repeats 8 + EMA, 6000 steps", "6k": "RGB, workspace view, the same",
+         "12k": "RGB, workspace view, 12,000 steps", "oracle": "state-given head, repeats 8 + EMA, 6000 steps"}
+ten = {k: load(TEN / f"{k}.json") for k in NAMES}
+print()
+print("| run (seed 0, 100 episodes) | success % [95 %] | " + " | ".join(t.removesuffix("-v3") for t in T) + " |")
+print("|---" * (2 + len(T)) + "|")
+for k, name in NAMES.items():
+    x = ten[k]
+    print(f"| {name} | {fmt(stats.suite_interval([x]))} | " + " | ".join(f"{100 * x[i].mean():.0f}" for i in range(len(T))) + " |")
+print()
+for a, b in (("6k", "full"), ("12k", "6k"), ("12k", "full"), ("oracle", "12k")):
+    print(f"{a} - {b}: {fmtd(stats.paired_difference([ten[a]], [ten[b]]))}")

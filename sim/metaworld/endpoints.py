@@ -21,6 +21,7 @@ import argparse
 import json
 import sys
 import warnings
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,7 @@ import simlib  # noqa: E402
 GOAL_POINT = {"reach-v3": "hand", "push-v3": "object", "pick-place-v3": "object"}
 
 
+@lru_cache(maxsize=None)
 def camera_frame(task: str) -> tuple[np.ndarray, np.ndarray, float]:
     """(position, rotation [3,3] with the camera's x right, y up, -z along the view, fovy in degrees) of corner4."""
     env = simlib.make_env(task)

@@ -268,7 +268,6 @@ class CameraRenderer:
         self.rotate = rotate
         self.size = size
         v = view(view_name)
-        self.view = v
         full = size if v.side == 1.0 else int(round(size / v.side))
         self._x0, self._y0 = int(round(v.x0 * full)), int(round(v.y0 * full))
         if self._x0 + size > full or self._y0 + size > full:
