@@ -334,7 +334,10 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, float(centre - half)), min(1.0, float(centre + half)))
+    # At 0/n and n/n the bound is exactly 0 or 1 (in floats it lands a hair inside, under or over the rate itself).
+    lo = 0.0 if successes == 0 else max(0.0, float(centre - half))
+    hi = 1.0 if successes == n else min(1.0, float(centre + half))
+    return (lo, hi)
 
 
 def write_mp4(path: Path, frames: list[np.ndarray] | np.ndarray, fps: int = FPS, crf: int = 23) -> None:

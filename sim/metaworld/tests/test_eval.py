@@ -98,3 +98,6 @@ def test_wilson_interval():
     lo, hi = simlib.wilson_interval(5, 10)
     assert abs(lo - 0.2366) < 1e-3 and abs(hi - 0.7634) < 1e-3
     assert simlib.wilson_interval(0, 20)[0] == 0.0 and simlib.wilson_interval(20, 20)[1] == 1.0
+    # 10/10 used to land at 0.9999999999999999, under the rate, which the report's chart refused.
+    for n in range(1, 31):
+        assert simlib.wilson_interval(n, n)[1] == 1.0 and simlib.wilson_interval(0, n)[0] == 0.0
