@@ -61,13 +61,43 @@ def matmul_peaks(threads: list[int]) -> dict[str, float]:
     return out
 
 
-def wog_breakdown(wog: str, model: str, reps: int, threads: int, checkpoint: str | None) -> dict[str, float]:
+def wog_breakdown(wog: str, model: str, reps: int, threads: int, checkpoint: str | None,
+                  dtype: str = "f32") -> dict[str, float]:
     with tempfile.NamedTemporaryFile(suffix=".json") as f:
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
         extra = ["--checkpoint", checkpoint] if checkpoint else []
-        sh([wog, "bench", "--model", model, "--breakdown", "--dtypes", "f32", "--steps", str(reps), "--json", f.name]
+        sh([wog, "bench", "--model", model, "--breakdown", "--dtypes", dtype, "--steps", str(reps), "--json", f.name]
            + extra, env)
-        return json.loads(Path(f.name).read_text())["parts"]["f32"]
+        return json.loads(Path(f.name).read_text())["parts"][dtype]
+
+
+def torch_int8(ref):
+    """PyTorch's own int8 for the same scope as `wog --dtype int8`: a copy of the reference whose vision towers'
+    nn.Linear layers are dynamically quantised (torch.ao quantize_dynamic, fbgemm, per-tensor qint8 weights)."""
+    import copy
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        q = copy.deepcopy(ref)
+        q.vision = torch.ao.quantization.quantize_dynamic(q.vision, {torch.nn.Linear}, dtype=torch.qint8)
+    return q
+
+
+def ort_int8(path: str, inputs, threads: int):
+    """onnxruntime's dynamic int8 quantisation (`quantize_dynamic`, QInt8 weights, every MatMul with a constant
+    weight: what a user deploying the exported chunk would run) of the exported f32 chunk at `path`."""
+    import onnxruntime as ort
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    qpath = path.replace(".onnx", ".int8.onnx")
+    quantize_dynamic(path, qpath, weight_type=QuantType.QInt8)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    sess = ort.InferenceSession(qpath, so, providers=["CPUExecutionProvider"])
+    feed = {i.name: t.numpy() for i, t in zip(sess.get_inputs(), inputs)}
+    return lambda: sess.run(None, feed)
 
 
 def free_port() -> int:
@@ -79,11 +109,12 @@ def free_port() -> int:
 class Server:
     """`wog serve` on a checkpoint with `threads` libtorch threads and --max-batch, on a free port."""
 
-    def __init__(self, wog: str, checkpoint: str, threads: int, max_batch: int):
+    def __init__(self, wog: str, checkpoint: str, threads: int, max_batch: int, dtype: str = "auto"):
         self.port = free_port()
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
         self.proc = subprocess.Popen([wog, "serve", "--checkpoint", checkpoint, "--port", str(self.port),
-                                      "--max-batch", str(max_batch)], env=env, stdout=subprocess.DEVNULL,
+                                      "--max-batch", str(max_batch), "--dtype", dtype], env=env,
+                                     stdout=subprocess.DEVNULL,
                                      stderr=subprocess.DEVNULL, cwd=ROOT)
         for _ in range(600):
             try:
@@ -112,6 +143,8 @@ def main():
     ap.add_argument("--reps", type=int, default=10, help="timed calls of each part per round")
     ap.add_argument("--requests", type=int, default=20, help="requests of the 1-client serving round")
     ap.add_argument("--threads", default="1,2")
+    ap.add_argument("--int8", action="store_true", help="also time `wog --dtype int8` (the checkpoint calibrated by "
+                                                          "`wog quantize`) beside PyTorch's and onnxruntime's dynamic int8")
     ap.add_argument("--out", default="bench/results/inference.md")
     ap.add_argument("--wog", default=os.environ.get("WOG_BIN", str(ROOT / "target/debug/wog")))
     ap.add_argument("--loadgen", default=os.environ.get("WOG_SERVE_BENCH_BIN",
@@ -142,6 +175,9 @@ def main():
 
             cell = {"flops": flops, "onnx_max_abs_diff": diff, "onnxruntime": onnxruntime.__version__, "rounds": []}
             servers = {mb: Server(a.wog, a.checkpoint, th, mb) for mb in (1, 8)} if a.checkpoint else {}
+            if a.int8:
+                ref_q, run_ort_q = torch_int8(ref), ort_int8(os.path.join(tmp, f"chunk{th}.onnx"), inputs, th)
+                servers["int8"] = Server(a.wog, a.checkpoint, th, 1, "int8")
             try:
                 for r in range(a.rounds):
                     # Each engine's idle worker threads (libgomp's, onnxruntime's) spin for a while after work: a
@@ -156,11 +192,21 @@ def main():
                     time.sleep(1)
                     rnd["onnxruntime_ms"] = tr.median_ms(run_ort, 2, a.reps, [])
                     time.sleep(1)
+                    if a.int8:
+                        rnd["wog_int8"] = wog_breakdown(a.wog, a.model, a.reps, th, a.checkpoint, "int8")
+                        time.sleep(1)
+                        rnd["serve_int8"] = servers["int8"].load(a.loadgen, 1, a.requests)
+                        time.sleep(1)
+                        torch.set_num_threads(th)
+                        rnd["torch_int8_ms"] = tr.median_ms(lambda: ref_q.act(*inputs), 2, a.reps, [])
+                        time.sleep(1)
+                        rnd["onnxruntime_int8_ms"] = tr.median_ms(run_ort_q, 2, a.reps, [])
+                        time.sleep(1)
                     print(th, r, rnd["wog"]["whole chunk (TrainedPolicy::act)"], rnd["torch"]["whole chunk (act)"],
                           rnd["onnxruntime_ms"], rnd.get("serve_1", {}).get("p50_ms"), file=sys.stderr)
                     cell["rounds"].append(rnd)
                 cell["serve"] = [dict(max_batch=mb, **s.load(a.loadgen, c, n)) for mb, s in servers.items()
-                                 for c, n in ((1, a.requests), (8, max(4, a.requests // 2)), (32, max(2, a.requests // 5)))]
+                                 if mb != "int8" for c, n in ((1, a.requests), (8, max(4, a.requests // 2)), (32, max(2, a.requests // 5)))]
             finally:
                 for s in servers.values():
                     s.close()
@@ -242,7 +288,36 @@ def report(raw: dict, a) -> str:
             for r in cell["serve"]:
                 md.append(f"| {r['max_batch']} | {r['clients']} | {r['requests']} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} "
                           f"| {r['throughput_rps']:.1f} | {r['policy_p50_ms']:.1f} |")
+        if "wog_int8" in rounds[0]:
+            md.append(int8_report(rounds, flops, peak, whole, ort, T("whole chunk (act)")))
     return "\n".join(md) + "\n"
+
+
+def int8_report(rounds, flops, peak, whole, ort, torch_f32) -> str:
+    """The int8 rows of one thread count: wog's int8 chunk by part and whole, beside the f32 peers of the same
+    rounds and PyTorch's and onnxruntime's own dynamic int8."""
+    q = lambda k: [r["wog_int8"][k] for r in rounds]  # noqa: E731
+    qw, tq, oq = q("whole chunk (TrainedPolicy::act)"), [r["torch_int8_ms"] for r in rounds], \
+        [r["onnxruntime_int8_ms"] for r in rounds]
+    tower = q("vision tower")
+    steps = [k for k in rounds[0]["wog_int8"] if k.startswith("DiT Euler step")]
+    dit = [sum(r["wog_int8"][k] for k in steps) + r["wog_int8"]["DiT plan (once a chunk)"] for r in rounds]
+    s1 = [r["serve_int8"]["p50_ms"] for r in rounds]
+    ratio = lambda a, b: spread([x / y for x, y in zip(a, b)])  # noqa: E731
+    md = ["\n### int8 (`--dtype int8`: the vision tower's linear layers in int8, fbgemm; everything else f32)\n",
+          "| | ms | wog int8 / it |", "|---|---|---|",
+          f"| **wog int8, whole chunk** | **{spread(qw)}** | |",
+          f"| wog int8, vision tower ({flops['vision tower'] / 1e6:.0f} MFLOP: "
+          f"{flops['vision tower'] / med(tower) / 1e6:.0f} GFLOP/s, {100 * flops['vision tower'] / med(tower) / 1e6 / peak:.0f} % "
+          f"of the f32 peak) | {spread(tower)} | |",
+          f"| wog int8, DiT plan + {len(steps)} Euler steps | {spread(dit)} | |",
+          f"| wog f32, whole chunk | {spread(whole)} | {ratio(qw, whole)} |",
+          f"| PyTorch f32 | {spread(torch_f32)} | {ratio(qw, torch_f32)} |",
+          f"| PyTorch, vision tower dynamic int8 (`quantize_dynamic`) | {spread(tq)} | {ratio(qw, tq)} |",
+          f"| onnxruntime f32 | {spread(ort)} | {ratio(qw, ort)} |",
+          f"| onnxruntime dynamic int8 (`quantize_dynamic`, every MatMul) | {spread(oq)} | {ratio(qw, oq)} |",
+          f"| `wog serve --dtype int8`, 1 client, p50 round trip | {spread(s1)} | {ratio(qw, s1)} |"]
+    return "\n".join(md)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,8 @@ pub struct BenchArgs<'a> {
     pub steps: usize,
     pub torch: bool,
     pub out: Option<&'a Path>,
-    /// Comma list of f32, bf16, auto (auto: f32, and bf16 too where this machine's bf16 matmul is faster).
+    /// Comma list of f32, bf16, int8 (with a calibrated checkpoint), auto (auto: f32, and bf16 too where this
+    /// machine's bf16 matmul is faster).
     pub dtypes: &'a str,
     /// Time one chunk's parts instead (`--steps` calls each), and write them as JSON here when given.
     pub breakdown: bool,
@@ -28,7 +29,14 @@ fn breakdown(a: &BenchArgs, cfg: &PolicyConfig, dts: &[&str]) -> Result<()> {
     for d in dts {
         let kind = kind_of(d);
         let policy = match a.checkpoint {
-            Some(ck) => wog_policy::trained::load_model(ck, wog_nn::Device::Cpu)?.0,
+            Some(ck) => {
+                let (p, ck) = wog_policy::trained::load_model(ck, wog_nn::Device::Cpu)?;
+                if *d == "int8" {
+                    wog_policy::int8::apply(&p, &wog_policy::int8::read(&ck)?)?;
+                }
+                p
+            }
+            None if *d == "int8" => anyhow::bail!("--dtypes int8 needs --checkpoint (calibrated by wog quantize)"),
             None => wog_model::Policy::new(cfg, wog_nn::Device::Cpu, 0)?,
         };
         cols.push(wog_train::bench::chunk_breakdown(policy, a.steps, kind)?);
@@ -73,6 +81,7 @@ fn dtypes(list: &str) -> Result<Vec<&'static str>> {
         let add: Vec<&'static str> = match d {
             "f32" => vec!["f32"],
             "bf16" => vec!["bf16"],
+            "int8" => vec!["int8"],
             "auto" => {
                 let c = wog_nn::autocast::resolve_dtype("auto", wog_nn::Device::Cpu)?;
                 tracing::info!("{}", c.reason);
@@ -82,7 +91,7 @@ fn dtypes(list: &str) -> Result<Vec<&'static str>> {
                     vec!["f32"]
                 }
             }
-            other => anyhow::bail!("--dtypes: `{other}`: expected a comma list of f32, bf16, auto"),
+            other => anyhow::bail!("--dtypes: `{other}`: expected a comma list of f32, bf16, int8, auto"),
         };
         for a in add {
             if !out.contains(&a) {
@@ -97,6 +106,7 @@ fn dtypes(list: &str) -> Result<Vec<&'static str>> {
 pub fn run(a: BenchArgs) -> Result<()> {
     let cfg = PolicyConfig::from_file(a.model)?;
     let dts = dtypes(a.dtypes)?;
+    anyhow::ensure!(a.breakdown || !dts.contains(&"int8"), "--dtypes int8: only with --breakdown --checkpoint");
     if a.breakdown {
         return breakdown(&a, &cfg, &dts);
     }

@@ -9,6 +9,7 @@ mod dataset;
 mod launch;
 mod params;
 mod plot;
+mod quantize;
 mod serve;
 
 #[derive(Parser)]
@@ -75,7 +76,8 @@ enum Cmd {
         /// Append the markdown table to this file.
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Dtypes to time, comma-separated: f32, bf16, auto (f32, plus bf16 where this machine runs it faster).
+        /// Dtypes to time, comma-separated: f32, bf16, int8 (--breakdown of a --checkpoint calibrated by
+        /// `wog quantize`), auto (f32, plus bf16 where this machine runs it faster).
         #[arg(long, default_value = "auto")]
         dtypes: String,
         /// Time one batch-1 chunk by part (vision tower, projector + LM, conditions, DiT plan, each Euler step,
@@ -130,6 +132,22 @@ enum Cmd {
         /// Also write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+    },
+    /// Calibrate a checkpoint for int8 inference (`--dtype int8`, CPU): run its vision tower in f32 over frames
+    /// of its data, store each layer's activation ranges in the checkpoint folder, and print how far the int8
+    /// tower's features are from f32's on other frames.
+    Quantize {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// A LeRobot dataset the policy acts on (its training data will do).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Frames to calibrate on, spread over the episodes.
+        #[arg(long, default_value_t = 64)]
+        frames: usize,
+        /// Camera to read (default: the dataset's first).
+        #[arg(long)]
+        image_key: Option<String>,
     },
     /// Inspect or re-compute a LeRobot dataset.
     Dataset {
@@ -280,6 +298,12 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Cmd::Quantize { checkpoint, dataset, frames, image_key } => quantize::run(quantize::QuantizeArgs {
+            checkpoint: &checkpoint,
+            dataset: &dataset,
+            frames,
+            image_key: image_key.as_deref(),
+        }),
         Cmd::Dataset { cmd: DatasetCmd::Info { path, json } } => dataset::info(&path, json),
         Cmd::Dataset { cmd: DatasetCmd::Stats { path } } => dataset::stats(&path),
         Cmd::Cache { cmd: CacheCmd::Build { dataset, model, seed, image_key, batch, device } } => {

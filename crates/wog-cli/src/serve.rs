@@ -29,7 +29,8 @@ pub struct ServeArgs {
     pub device: String,
     /// Inference dtype: auto (bf16 where a start-up matmul probe finds it faster, else f32; the log says which
     /// and why), f32, or bf16 (libtorch's autocast from the f32 weights: 1.6x faster chunks on an AVX512-BF16 CPU,
-    /// ~100x slower on one without fast bf16, BENCHMARKS.md).
+    /// ~100x slower on one without fast bf16, BENCHMARKS.md), or int8 (the vision tower's linear layers in int8
+    /// on the CPU, at the ranges `wog quantize` stored in the checkpoint; an opt-in with a measured effect).
     #[arg(long, default_value = "auto")]
     pub dtype: String,
     /// Server seed: request r of connection c samples its noise from seed mix(N, c, r) unless the

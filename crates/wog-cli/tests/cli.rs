@@ -343,3 +343,70 @@ fn wog_act_is_the_library_trained_policy_and_the_seeded_sampler() {
     let other = policy.act(&wog_serve::Observation { noise_seed: Some(4), ..obs }).unwrap().data;
     assert_ne!(other, library);
 }
+
+/// Issue 14: `wog quantize` calibrates a checkpoint's vision tower on frames of a dataset; `--dtype int8` then acts
+/// with it (close to f32, and not f32), and refuses a checkpoint without (or with another model's) calibration.
+#[test]
+fn quantize_calibrates_and_int8_acts_close_to_f32() {
+    let ck = latest_checkpoint_copy("int8");
+    let dir = ck.parent().unwrap().to_path_buf();
+    let ds = dir.join("ds");
+    copy_dir(&root().join("fixtures/lerobot/v30_h264"), &ds);
+    let png = dir.join("x.png");
+    write_png(&png, 32, 32);
+    let ck_s = ck.to_str().unwrap();
+    let act = |dtype: &str| {
+        wog(&[
+            "act",
+            "--checkpoint",
+            ck_s,
+            "--image",
+            png.to_str().unwrap(),
+            "--prompt",
+            "push",
+            "--seed",
+            "3",
+            "--dtype",
+            dtype,
+        ])
+    };
+    let chunk = |out: Output| -> Vec<f64> {
+        serde_json::from_str::<serde_json::Value>(ok(out, "wog act").trim()).unwrap()["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect::<Vec<_>>())
+            .collect()
+    };
+    let uncalibrated = act("int8");
+    assert!(!uncalibrated.status.success(), "int8 without a calibration must fail");
+    let err = String::from_utf8_lossy(&uncalibrated.stderr);
+    assert!(err.contains("wog quantize") && err.lines().count() == 1, "one line saying how to calibrate: {err}");
+
+    let out = ok(
+        wog(&["quantize", "--checkpoint", ck_s, "--dataset", ds.to_str().unwrap(), "--frames", "8"]),
+        "wog quantize",
+    );
+    assert!(out.contains("layers calibrated on 8 frames") && out.contains("relative error"), "{out}");
+    let cal: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ck.join("int8_calibration.json")).unwrap()).unwrap();
+    let layers: Vec<String> = cal["layers"].as_object().unwrap().keys().cloned().collect();
+    // dinov2-tiny: 2 layers x (query, key, value, output, fc1, fc2).
+    assert_eq!(layers.len(), 12, "{layers:?}");
+
+    let (f32_chunk, int8_chunk) = (chunk(act("f32")), chunk(act("int8")));
+    assert_eq!(f32_chunk.len(), int8_chunk.len());
+    let diff: f64 = f32_chunk.iter().zip(&int8_chunk).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
+    let norm: f64 = f32_chunk.iter().map(|a| a * a).sum::<f64>().sqrt();
+    assert!(diff > 0.0, "int8 answered exactly the f32 chunk: the int8 layers did not run");
+    assert!(diff < 0.1 * norm, "int8 chunk {diff} from f32's (norm {norm})");
+
+    // A calibration that lacks one of the model's layers is refused, naming the layer.
+    let mut cal = cal;
+    let first = layers[0].clone();
+    cal["layers"].as_object_mut().unwrap().remove(&first);
+    std::fs::write(ck.join("int8_calibration.json"), cal.to_string()).unwrap();
+    let bad = act("int8");
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains(&first), "{}", String::from_utf8_lossy(&bad.stderr));
+}

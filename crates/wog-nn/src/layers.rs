@@ -1,7 +1,9 @@
 //! Shared layers. Parameter names mirror the Hugging Face / timm checkpoints (`weight`, `bias`).
 
-use crate::{Init, Path, Tensor};
+use crate::int8::{Int8Linear, Int8Ranges, Observer};
+use crate::{Init, Kind, Path, Tensor};
 use serde::{Deserialize, Serialize};
+use std::cell::RefCell;
 
 /// Standard transformer weight init: N(0, 0.02).
 pub const INIT_STD: f64 = 0.02;
@@ -15,6 +17,17 @@ pub fn normal_init() -> Init {
 pub struct Linear {
     pub weight: Tensor,
     pub bias: Option<Tensor>,
+    /// Inference-only int8 state (see [`crate::int8`]): off unless a policy is quantised to act.
+    int8: RefCell<Int8State>,
+}
+
+#[derive(Debug, Default)]
+enum Int8State {
+    #[default]
+    Off,
+    /// f32 forward passes that record their activation ranges (calibration).
+    Observing(Observer),
+    On(Int8Linear),
 }
 
 impl Linear {
@@ -25,7 +38,7 @@ impl Linear {
     pub fn with_init(vs: Path, in_dim: i64, out_dim: i64, bias: bool, init: Init) -> Self {
         let weight = vs.var("weight", &[out_dim, in_dim], init);
         let bias = bias.then(|| vs.var("bias", &[out_dim], Init::Const(0.0)));
-        Self { weight, bias }
+        Self { weight, bias, int8: RefCell::default() }
     }
 
     /// Zero-initialised (DiT adaLN-Zero and final layers).
@@ -38,14 +51,60 @@ impl Linear {
     }
 
     /// [.., in] -> [.., out]. Computes in `x`'s dtype: f32 master weights are cast for a bf16 input
-    /// (mixed precision; gradients flow back to the f32 weights).
+    /// (mixed precision; gradients flow back to the f32 weights). A layer switched to int8
+    /// ([`Linear::quantize_int8`]) answers an f32 input with the int8 kernel.
     pub fn forward(&self, x: &Tensor) -> Tensor {
+        match &mut *self.int8.borrow_mut() {
+            Int8State::Off => {}
+            Int8State::On(q) if x.kind() == Kind::Float => return q.forward(x),
+            Int8State::On(_) => {}
+            Int8State::Observing(obs) => {
+                let y = self.forward_float(x);
+                obs.record(x, &y);
+                return y;
+            }
+        }
+        self.forward_float(x)
+    }
+
+    fn forward_float(&self, x: &Tensor) -> Tensor {
         if x.kind() == self.weight.kind() {
             x.linear(&self.weight, self.bias.as_ref())
         } else {
             let b = self.bias.as_ref().map(|b| b.to_kind(x.kind()));
             x.linear(&self.weight.to_kind(x.kind()), b.as_ref())
         }
+    }
+}
+
+impl Linear {
+    /// Starts recording the activation ranges of the following f32 forward passes (int8 calibration).
+    pub fn observe_int8(&self) {
+        *self.int8.borrow_mut() = Int8State::Observing(Observer::default());
+    }
+
+    /// The ranges recorded since [`Linear::observe_int8`] (`None` before any call, or when not observing).
+    pub fn observed_int8(&self) -> Option<Int8Ranges> {
+        match &*self.int8.borrow() {
+            Int8State::Observing(o) => o.ranges(),
+            _ => None,
+        }
+    }
+
+    /// Answers f32 inputs with an int8 copy of the current weights at `ranges` from now on (CPU only).
+    pub fn quantize_int8(&self, ranges: &Int8Ranges) -> crate::Result<()> {
+        let q = Int8Linear::new(&self.weight, self.bias.as_ref(), ranges)?;
+        *self.int8.borrow_mut() = Int8State::On(q);
+        Ok(())
+    }
+
+    /// Back to the f32 weights (ends calibration or int8).
+    pub fn clear_int8(&self) {
+        *self.int8.borrow_mut() = Int8State::Off;
+    }
+
+    pub fn is_int8(&self) -> bool {
+        matches!(&*self.int8.borrow(), Int8State::On(_))
     }
 }
 
@@ -70,7 +129,7 @@ impl LayerNorm {
 
     /// A LayerNorm without learnable parameters (DiT's pre-modulation norm).
     pub fn no_affine(dim: i64, eps: f64, device: crate::Device) -> Self {
-        let ones = Tensor::ones([dim], (crate::Kind::Float, device));
+        let ones = Tensor::ones([dim], (Kind::Float, device));
         Self { weight: ones, bias: None, dim, eps }
     }
 
@@ -106,8 +165,8 @@ impl RmsNorm {
     /// [.., dim] -> [.., dim]
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let kind = x.kind();
-        let xf = x.to_kind(crate::Kind::Float);
-        let var = xf.pow_tensor_scalar(2).mean_dim(-1, true, crate::Kind::Float);
+        let xf = x.to_kind(Kind::Float);
+        let var = xf.pow_tensor_scalar(2).mean_dim(-1, true, Kind::Float);
         let normed = xf * (var + self.eps).rsqrt();
         normed.to_kind(kind) * self.weight.to_kind(kind)
     }
@@ -191,8 +250,8 @@ impl Mlp {
 pub fn sinusoidal_embedding(t: &Tensor, dim: i64, max_period: f64) -> Tensor {
     let half = dim / 2;
     let device = t.device();
-    let freqs = (Tensor::arange(half, (crate::Kind::Float, device)) * (-(max_period.ln()) / half as f64)).exp();
-    let args = t.to_kind(crate::Kind::Float).unsqueeze(-1) * freqs.unsqueeze(0);
+    let freqs = (Tensor::arange(half, (Kind::Float, device)) * (-(max_period.ln()) / half as f64)).exp();
+    let args = t.to_kind(Kind::Float).unsqueeze(-1) * freqs.unsqueeze(0);
     let emb = Tensor::cat(&[args.cos(), args.sin()], -1);
     if dim % 2 == 1 {
         Tensor::cat(&[emb.shallow_clone(), emb.zeros_like().narrow(-1, 0, 1)], -1)

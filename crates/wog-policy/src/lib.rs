@@ -24,6 +24,7 @@
 //! ```
 
 pub mod checkpoint;
+pub mod int8;
 pub mod norm;
 pub mod trained;
 
@@ -42,7 +43,7 @@ pub enum PolicyError {
     Observation { index: usize, msg: String },
     #[error("policy output: {0}")]
     Output(String),
-    #[error("--dtype: got `{0}`, expected f32, bf16 or auto")]
+    #[error("--dtype: got `{0}`, expected f32, bf16, int8 or auto")]
     Dtype(String),
     #[error(transparent)]
     Model(#[from] wog_model::PolicyError),

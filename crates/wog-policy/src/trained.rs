@@ -103,9 +103,10 @@ pub struct TrainedPolicy {
 
 impl TrainedPolicy {
     /// Loads a checkpoint (a `step-N` folder, its `checkpoints/` parent or a run's out_dir) on `device`
-    /// (`cpu`, `cuda`, `cuda:N`) to act in `dtype`: `f32`, `bf16` (autocast from the f32 weights), or `auto` (bf16
-    /// only where a short matmul probe finds it faster; the log says which and why, and an explicit `bf16` on a
-    /// CPU without fast bf16 is warned about with the measured ratio).
+    /// (`cpu`, `cuda`, `cuda:N`) to act in `dtype`: `f32`, `bf16` (autocast from the f32 weights), `int8` (the
+    /// vision tower's linear layers in int8 on the CPU, at the ranges `wog quantize` calibrated into the
+    /// checkpoint), or `auto` (bf16 only where a short matmul probe finds it faster; the log says which and why,
+    /// and an explicit `bf16` on a CPU without fast bf16 is warned about with the measured ratio).
     pub fn load(path: &Path, device: &str, dtype: &str) -> Result<Self> {
         Self::load_with(path, device, dtype, Weights::Ema)
     }
@@ -113,6 +114,9 @@ impl TrainedPolicy {
     /// [`TrainedPolicy::load`] with the choice of [`Weights`] (`wog serve --raw-weights`).
     pub fn load_with(path: &Path, device: &str, dtype: &str, weights: Weights) -> Result<Self> {
         let device = wog_nn::parse_device(device)?;
+        if dtype == "int8" {
+            return Self::load_int8(path, device, weights);
+        }
         let choice = wog_nn::autocast::resolve_dtype(dtype, device).map_err(|_| PolicyError::Dtype(dtype.into()))?;
         // A measured choice is logged (a slow bf16 as a warning); an explicit f32 is not news.
         match choice.bf16_over_f32 {
@@ -124,6 +128,24 @@ impl TrainedPolicy {
         let (policy, ck) = load_model_with(path, device, weights)?;
         let norm = ActionNorm::from_checkpoint(&ck)?;
         Ok(Self::from_policy(policy, norm).with_compute(compute))
+    }
+
+    /// `--dtype int8`: the vision tower's linear layers in int8 at the checkpoint's calibrated ranges
+    /// ([`crate::int8`]), everything else f32. CPU only.
+    fn load_int8(path: &Path, device: wog_nn::Device, weights: Weights) -> Result<Self> {
+        if device != wog_nn::Device::Cpu {
+            return Err(PolicyError::Dtype("int8 (the int8 kernels run on the CPU only)".into()));
+        }
+        let (policy, ck) = load_model_with(path, device, weights)?;
+        let cal = crate::int8::read(&ck)?;
+        let n = crate::int8::apply(&policy, &cal)?;
+        tracing::info!(
+            "dtype int8: {n} vision-tower linear layers in int8 (calibrated on {} frames of {})",
+            cal.frames,
+            cal.source
+        );
+        let norm = ActionNorm::from_checkpoint(&ck)?;
+        Ok(Self::from_policy(policy, norm))
     }
 
     /// Wraps a policy already in memory (`norm`: how to un-normalise its chunks; `None` leaves them normalised).

@@ -415,4 +415,20 @@ impl VisionEncoder for Dinov2Model {
     fn validate(&self, pixels01: &Tensor) -> Result<()> {
         common::check_image("pixels01", pixels01, 3, self.cfg.patch_size)
     }
+    fn linears(&self) -> Vec<(String, &Linear)> {
+        let mut out = Vec::new();
+        for (i, l) in self.layers.iter().enumerate() {
+            let a = &l.attn;
+            for (n, lin) in [("query", &a.q), ("key", &a.k), ("value", &a.v), ("output", &a.o)] {
+                out.push((format!("layer.{i}.attention.{n}"), lin));
+            }
+            let (n1, n2, l1, l2) = match &l.ffn {
+                Ffn::Mlp { fc1, fc2, .. } => ("mlp.fc1", "mlp.fc2", fc1, fc2),
+                Ffn::SwiGlu { w_in, w_out } => ("mlp.weights_in", "mlp.weights_out", w_in, w_out),
+            };
+            out.push((format!("layer.{i}.{n1}"), l1));
+            out.push((format!("layer.{i}.{n2}"), l2));
+        }
+        out
+    }
 }

@@ -60,6 +60,12 @@ pub trait VisionEncoder: Send {
         common::check_image("pixels01", pixels01, 3, 1)
     }
 
+    /// The tower's linear layers by name (what int8 inference quantises, [`wog_nn::int8`]); empty for a tower
+    /// that stays in its own dtype.
+    fn linears(&self) -> Vec<(String, &wog_nn::layers::Linear)> {
+        Vec::new()
+    }
+
     /// [`VisionEncoder::validate`] then [`VisionEncoder::encode`]: never panics on a bad input.
     /// pixels: [batch, 3, H, W] in [0, 1] -> [batch, N, dim]
     fn try_encode(&self, pixels01: &Tensor) -> Result<Tensor> {
@@ -83,5 +89,8 @@ impl<M: VisionEncoder> VisionEncoder for Pretrained<M> {
     }
     fn validate(&self, pixels01: &Tensor) -> Result<()> {
         self.model.validate(pixels01)
+    }
+    fn linears(&self) -> Vec<(String, &wog_nn::layers::Linear)> {
+        self.model.linears()
     }
 }
