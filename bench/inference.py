@@ -86,12 +86,15 @@ def torch_int8(ref):
 
 def ort_int8(path: str, inputs, threads: int):
     """onnxruntime's dynamic int8 quantisation (`quantize_dynamic`, QInt8 weights, every MatMul with a constant
-    weight: what a user deploying the exported chunk would run) of the exported f32 chunk at `path`."""
+    weight: what a user deploying the exported chunk would run) of the exported f32 chunk at `path`, after
+    onnxruntime's own pre-processing (shape inference; without it the quantised Gemm nodes do not load)."""
     import onnxruntime as ort
     from onnxruntime.quantization import QuantType, quantize_dynamic
+    from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    qpath = path.replace(".onnx", ".int8.onnx")
-    quantize_dynamic(path, qpath, weight_type=QuantType.QInt8)
+    pre, qpath = path.replace(".onnx", ".pre.onnx"), path.replace(".onnx", ".int8.onnx")
+    quant_pre_process(path, pre)
+    quantize_dynamic(pre, qpath, weight_type=QuantType.QInt8)
     so = ort.SessionOptions()
     so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -112,17 +115,20 @@ class Server:
     def __init__(self, wog: str, checkpoint: str, threads: int, max_batch: int, dtype: str = "auto"):
         self.port = free_port()
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+        self.log = tempfile.NamedTemporaryFile(suffix=".serve.log")
         self.proc = subprocess.Popen([wog, "serve", "--checkpoint", checkpoint, "--port", str(self.port),
                                       "--max-batch", str(max_batch), "--dtype", dtype], env=env,
-                                     stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.DEVNULL, cwd=ROOT)
+                                     stdout=subprocess.DEVNULL, stderr=self.log, cwd=ROOT)
         for _ in range(600):
             try:
                 socket.create_connection(("127.0.0.1", self.port), 0.2).close()
                 return
             except OSError:
+                if self.proc.poll() is not None:
+                    break
                 time.sleep(0.1)
-        raise RuntimeError("wog serve never opened its port")
+        tail = Path(self.log.name).read_text(errors="replace")[-2000:]
+        raise RuntimeError(f"wog serve --dtype {dtype} never opened its port:\n{tail}")
 
     def load(self, loadgen: str, clients: int, requests: int, size: int = 128) -> dict:
         out = sh([loadgen, "load", "--url", f"ws://127.0.0.1:{self.port}", "--clients", str(clients), "--requests",
@@ -132,6 +138,7 @@ class Server:
     def close(self):
         self.proc.kill()
         self.proc.wait()
+        self.log.close()
 
 
 def main():

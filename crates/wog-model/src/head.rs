@@ -82,14 +82,14 @@ impl DitBlock {
             + Linear::num_params(h, 6 * h, true)
     }
 
-    /// The block's adaLN modulations for a batch of timestep embeddings t [s, h] (row i = step i), as
-    /// [1, 1, h] tensors per step, ready to broadcast over a batch: (shift1, scale1 + 1, gate1, shift2,
-    /// scale2 + 1, gate2).
+    /// The block's adaLN modulations for a batch of timestep embeddings t [s, h] (row i = step i), as [h]
+    /// vectors per step (τ is the same for every row of a chunk, so they apply to the whole batch): (shift1,
+    /// scale1 + 1, gate1, shift2, scale2 + 1, gate2).
     fn step_modulations(&self, t: &Tensor) -> Vec<[Tensor; 6]> {
-        let m = self.ada_ln.forward(&t.silu()).unsqueeze(1).chunk(6, -1);
+        let m = self.ada_ln.forward(&t.silu()).chunk(6, -1);
         (0..t.size()[0])
             .map(|i| {
-                let r = |j: usize| m[j].narrow(0, i, 1);
+                let r = |j: usize| m[j].get(i);
                 [r(0), r(1) + 1.0, r(2), r(3), r(4) + 1.0, r(5)]
             })
             .collect()
@@ -106,17 +106,25 @@ impl DitBlock {
         }
     }
 
-    /// [`DitBlock::forward`] with the modulations of one step and the conditions' cache precomputed.
-    /// x [b, n, h] -> [b, n, h]
-    fn forward_planned(&self, x: &Tensor, m: &[Tensor; 6], cross: &CrossCache) -> Tensor {
-        let y = self.norm1.forward(x) * &m[1] + &m[0];
-        let x = x + &m[2] * self.attn.forward_self(&y, None);
+    /// [`DitBlock::forward`] with the modulations of one step, the self-attention's fused projections and the
+    /// conditions' cache precomputed: each modulation rides in its LayerNorm's affine, each gated residual is one
+    /// `addcmul`. x [b, n, h] -> [b, n, h]
+    fn forward_planned(
+        &self,
+        x: &Tensor,
+        m: &[Tensor; 6],
+        qkv: &(Tensor, Option<Tensor>),
+        cross: &CrossCache,
+    ) -> Tensor {
+        let (h, eps) = ([self.norm1.dim], self.norm1.eps);
+        let y = x.layer_norm(h, Some(&m[1]), Some(&m[0]), eps, true);
+        let x = x.addcmul(&m[2], &self.attn.forward_self_fused(&y, qkv));
         let x = match cross {
             CrossCache::Constant(c) => x + c,
             CrossCache::KeysValues(k, v) => &x + self.cross_attn.forward_cross_kv(&self.norm2.forward(&x), k, v, None),
         };
-        let y = self.norm3.forward(&x) * &m[4] + &m[3];
-        &x + &m[5] * self.mlp.forward(&y)
+        let y = x.layer_norm([self.norm3.dim], Some(&m[4]), Some(&m[3]), self.norm3.eps, true);
+        x.addcmul(&m[5], &self.mlp.forward(&y))
     }
 
     /// x [b, n, h], cond [b, m, h], t [b, h] -> [b, n, h]
@@ -150,8 +158,10 @@ pub struct SamplePlan {
     kind: Kind,
     /// [step][block] modulations.
     mods: Vec<Vec<[Tensor; 6]>>,
-    /// [step]: the final layer's (shift, scale + 1), each [1, 1, h].
+    /// [step]: the final layer's (shift, scale + 1), each [h].
     final_mods: Vec<[Tensor; 2]>,
+    /// [block]: the self-attention's q, k, v projections as one weight (and bias).
+    qkv: Vec<(Tensor, Option<Tensor>)>,
     cross: Vec<CrossCache>,
     /// [1, tokens, h]
     positions: Tensor,
@@ -332,14 +342,21 @@ impl DitHead {
         let mods = (0..steps)
             .map(|i| per_block.iter().map(|b| std::array::from_fn(|j| b[i][j].shallow_clone())).collect())
             .collect();
-        let fm = self.final_ada_ln.forward(&t.silu()).unsqueeze(1).chunk(2, -1);
-        let final_mods =
-            (0..steps).map(|i| [fm[0].narrow(0, i as i64, 1), fm[1].narrow(0, i as i64, 1) + 1.0]).collect();
+        let fm = self.final_ada_ln.forward(&t.silu()).chunk(2, -1);
+        let final_mods = (0..steps).map(|i| [fm[0].get(i as i64), fm[1].get(i as i64) + 1.0]).collect();
         SamplePlan {
             steps,
             kind,
             mods,
             final_mods,
+            qkv: self
+                .blocks
+                .iter()
+                .map(|b| {
+                    let (w, bias) = b.attn.fused_qkv();
+                    (w.to_kind(kind), bias.map(|t| t.to_kind(kind)))
+                })
+                .collect(),
             cross: self.blocks.iter().map(|b| b.cross_cache(cond)).collect(),
             positions: self.positional_embedding.unsqueeze(0).to_kind(kind),
         }
@@ -351,11 +368,12 @@ impl DitHead {
         let p = self.cfg.action_patch.max(1);
         let patches = x.to_kind(plan.kind).reshape([b, n / p, p * d]);
         let mut h = self.x_embedder.forward(&patches) + &plan.positions;
-        for (block, (m, cross)) in self.blocks.iter().zip(plan.mods[i].iter().zip(&plan.cross)) {
-            h = block.forward_planned(&h, m, cross);
+        for (k, block) in self.blocks.iter().enumerate() {
+            h = block.forward_planned(&h, &plan.mods[i][k], &plan.qkv[k], &plan.cross[k]);
         }
         let [shift, scale] = &plan.final_mods[i];
-        let v = self.final_linear.forward(&(self.final_norm.forward(&h) * scale + shift)).reshape([b, n, d]);
+        let normed = h.layer_norm([self.final_norm.dim], Some(scale), Some(shift), self.final_norm.eps, true);
+        let v = self.final_linear.forward(&normed).reshape([b, n, d]);
         x + v.to_kind(Kind::Float) * (1.0 / plan.steps as f64)
     }
 }

@@ -137,6 +137,32 @@ impl Attention {
         self.o.forward(&y.transpose(1, 2).reshape([b, n, self.cfg.num_heads * self.cfg.head_dim]))
     }
 
+    /// The q, k and v projections as one [q + 2·kv, dim] weight (and bias), for a caller that runs the same
+    /// self-attention many times ([`Attention::forward_self_fused`]): one matmul instead of three.
+    pub fn fused_qkv(&self) -> (Tensor, Option<Tensor>) {
+        match &self.proj {
+            Proj::Fused(qkv) => (qkv.weight.shallow_clone(), qkv.bias.as_ref().map(Tensor::shallow_clone)),
+            Proj::Separate { q, k, v } => {
+                let w = Tensor::cat(&[&q.weight, &k.weight, &v.weight], 0).detach();
+                let b = match (&q.bias, &k.bias, &v.bias) {
+                    (Some(a), Some(b), Some(c)) => Some(Tensor::cat(&[a, b, c], 0).detach()),
+                    _ => None,
+                };
+                (w, b)
+            }
+        }
+    }
+
+    /// [`Attention::forward_self`] with the projections of [`Attention::fused_qkv`]. `x`: [b, n, dim] -> [b, n, dim].
+    pub fn forward_self_fused(&self, x: &Tensor, qkv: &(Tensor, Option<Tensor>)) -> Tensor {
+        let y = x.linear(&qkv.0, qkv.1.as_ref());
+        let (q_out, kv_out) = (self.cfg.num_heads * self.cfg.head_dim, self.cfg.num_kv_heads * self.cfg.head_dim);
+        let q = self.heads(y.narrow(-1, 0, q_out), self.cfg.num_heads);
+        let k = self.heads(y.narrow(-1, q_out, kv_out), self.cfg.num_kv_heads);
+        let v = self.heads(y.narrow(-1, q_out + kv_out, kv_out), self.cfg.num_kv_heads);
+        self.attend(&q, &k, &v, None, false)
+    }
+
     /// Self-attention. `x`: [b, n, dim] -> [b, n, dim].
     pub fn forward_self(&self, x: &Tensor, mask: Option<&Tensor>) -> Tensor {
         let (q, k, v) = self.project(x, x);

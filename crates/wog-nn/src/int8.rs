@@ -170,6 +170,31 @@ impl Int8Linear {
         })
     }
 
+    /// One int8 layer computing several layers that read the same input (a ViT's q, k and v), their outputs
+    /// concatenated: one GEMM instead of several. `parts`: (weight [out_i, in], bias, ranges) each.
+    pub fn fused(parts: &[(&Tensor, Option<&Tensor>, &Int8Ranges)]) -> Result<Self> {
+        let Some(first) = parts.first() else { return Err(NnError::Shape("int8 fused: no layers".into())) };
+        let w = Tensor::cat(&parts.iter().map(|p| p.0.detach()).collect::<Vec<_>>(), 0);
+        let b = Tensor::cat(
+            &parts
+                .iter()
+                .map(|p| match p.1 {
+                    Some(b) => b.detach(),
+                    None => Tensor::zeros([p.0.size()[0]], (Kind::Float, Device::Cpu)),
+                })
+                .collect::<Vec<_>>(),
+            0,
+        );
+        let mut r = first.2.clone();
+        for p in &parts[1..] {
+            r.input_min.iter_mut().zip(&p.2.input_min).for_each(|(a, b)| *a = a.min(*b));
+            r.input_max.iter_mut().zip(&p.2.input_max).for_each(|(a, b)| *a = a.max(*b));
+            r.output_min.extend_from_slice(&p.2.output_min);
+            r.output_max.extend_from_slice(&p.2.output_max);
+        }
+        Self::new(&w, Some(&b), &r)
+    }
+
     /// [.., in] (f32) -> [.., out] (f32)
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let x = if x.dim() < 2 { x.unsqueeze(0) } else { x.shallow_clone() };

@@ -27,7 +27,8 @@ enum Int8State {
     Off,
     /// f32 forward passes that record their activation ranges (calibration).
     Observing(Observer),
-    On(Int8Linear),
+    /// The int8 layer, and the ranges it was built from (for a caller that fuses layers).
+    On(Int8Linear, Int8Ranges),
 }
 
 impl Linear {
@@ -56,8 +57,8 @@ impl Linear {
     pub fn forward(&self, x: &Tensor) -> Tensor {
         match &mut *self.int8.borrow_mut() {
             Int8State::Off => {}
-            Int8State::On(q) if x.kind() == Kind::Float => return q.forward(x),
-            Int8State::On(_) => {}
+            Int8State::On(q, _) if x.kind() == Kind::Float => return q.forward(x),
+            Int8State::On(..) => {}
             Int8State::Observing(obs) => {
                 let y = self.forward_float(x);
                 obs.record(x, &y);
@@ -94,8 +95,16 @@ impl Linear {
     /// Answers f32 inputs with an int8 copy of the current weights at `ranges` from now on (CPU only).
     pub fn quantize_int8(&self, ranges: &Int8Ranges) -> crate::Result<()> {
         let q = Int8Linear::new(&self.weight, self.bias.as_ref(), ranges)?;
-        *self.int8.borrow_mut() = Int8State::On(q);
+        *self.int8.borrow_mut() = Int8State::On(q, ranges.clone());
         Ok(())
+    }
+
+    /// The ranges an int8 layer was built from (`None` while it computes in f32).
+    pub fn int8_ranges(&self) -> Option<Int8Ranges> {
+        match &*self.int8.borrow() {
+            Int8State::On(_, r) => Some(r.clone()),
+            _ => None,
+        }
     }
 
     /// Back to the f32 weights (ends calibration or int8).
@@ -104,7 +113,7 @@ impl Linear {
     }
 
     pub fn is_int8(&self) -> bool {
-        matches!(&*self.int8.borrow(), Int8State::On(_))
+        matches!(&*self.int8.borrow(), Int8State::On(..))
     }
 }
 

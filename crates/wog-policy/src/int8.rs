@@ -97,6 +97,9 @@ pub fn apply(policy: &Policy, cal: &Int8Calibration) -> Result<usize> {
     for (name, l) in &layers {
         l.quantize_int8(&cal.layers[name])?;
     }
+    for tower in &policy.vlm.vision {
+        tower.fuse_int8()?;
+    }
     Ok(layers.len())
 }
 

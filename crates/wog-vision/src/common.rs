@@ -108,6 +108,8 @@ pub struct SelfAttention {
     pub v: Linear,
     pub o: Linear,
     pub heads: i64,
+    /// q, k and v as one int8 GEMM ([`SelfAttention::fuse_int8`]); used while the three layers are in int8.
+    qkv_int8: std::cell::RefCell<Option<wog_nn::int8::Int8Linear>>,
 }
 
 impl SelfAttention {
@@ -119,7 +121,22 @@ impl SelfAttention {
             v: Linear::new(sub(vs, names[2]), dim, dim, qkv_bias),
             o: Linear::new(sub(vs, names[3]), dim, dim, true),
             heads,
+            qkv_int8: Default::default(),
         }
+    }
+
+    /// Once q, k and v are int8 ([`Linear::quantize_int8`]), computes the three as one int8 GEMM over their
+    /// concatenated weights (one input quantisation and one kernel call instead of three). Returns whether it
+    /// fused; a later return of the layers to f32 stops the fused path too.
+    pub fn fuse_int8(&self) -> wog_nn::Result<bool> {
+        let (Some(rq), Some(rk), Some(rv)) = (self.q.int8_ranges(), self.k.int8_ranges(), self.v.int8_ranges()) else {
+            return Ok(false);
+        };
+        let part = |l: &'_ Linear, r| (l.weight.shallow_clone(), l.bias.as_ref().map(Tensor::shallow_clone), r);
+        let parts = [part(&self.q, rq), part(&self.k, rk), part(&self.v, rv)];
+        let refs: Vec<_> = parts.iter().map(|(w, b, r)| (w, b.as_ref(), r)).collect();
+        *self.qkv_int8.borrow_mut() = Some(wog_nn::int8::Int8Linear::fused(&refs)?);
+        Ok(true)
     }
 
     pub fn num_params(dim: i64, qkv_bias: bool) -> u64 {
@@ -131,7 +148,14 @@ impl SelfAttention {
         let (b, n, d) = x.size3().expect("[b, n, d]");
         let hd = d / self.heads;
         let split = |t: Tensor| t.view([b, n, self.heads, hd]).transpose(1, 2);
-        let (q, k, v) = (split(self.q.forward(x)), split(self.k.forward(x)), split(self.v.forward(x)));
+        let fused = match &*self.qkv_int8.borrow() {
+            Some(f) if x.kind() == wog_nn::Kind::Float && self.q.is_int8() => Some(f.forward(x)),
+            _ => None,
+        };
+        let (q, k, v) = match fused {
+            Some(y) => (split(y.narrow(-1, 0, d)), split(y.narrow(-1, d, d)), split(y.narrow(-1, 2 * d, d))),
+            None => (split(self.q.forward(x)), split(self.k.forward(x)), split(self.v.forward(x))),
+        };
         let y = Tensor::scaled_dot_product_attention(&q, &k, &v, None::<&Tensor>, 0.0, false, None, false);
         self.o.forward(&y.transpose(1, 2).reshape([b, n, d]))
     }

@@ -431,4 +431,11 @@ impl VisionEncoder for Dinov2Model {
         }
         out
     }
+    fn fuse_int8(&self) -> wog_nn::Result<usize> {
+        let mut n = 0;
+        for l in &self.layers {
+            n += l.attn.fuse_int8()? as usize;
+        }
+        Ok(n)
+    }
 }

@@ -66,6 +66,12 @@ pub trait VisionEncoder: Send {
         Vec::new()
     }
 
+    /// After [`VisionEncoder::linears`] were switched to int8: fuses what reads the same input into one int8
+    /// GEMM (a ViT's q, k, v); returns how many fused layers it made (0: nothing to fuse).
+    fn fuse_int8(&self) -> wog_nn::Result<usize> {
+        Ok(0)
+    }
+
     /// [`VisionEncoder::validate`] then [`VisionEncoder::encode`]: never panics on a bad input.
     /// pixels: [batch, 3, H, W] in [0, 1] -> [batch, N, dim]
     fn try_encode(&self, pixels01: &Tensor) -> Result<Tensor> {
@@ -92,5 +98,8 @@ impl<M: VisionEncoder> VisionEncoder for Pretrained<M> {
     }
     fn linears(&self) -> Vec<(String, &wog_nn::layers::Linear)> {
         self.model.linears()
+    }
+    fn fuse_int8(&self) -> wog_nn::Result<usize> {
+        self.model.fuse_int8()
     }
 }
