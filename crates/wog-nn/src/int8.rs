@@ -216,25 +216,34 @@ mod tests {
 
     #[test]
     fn int8_linear_follows_f32_within_quantisation_error_and_is_not_f32() {
-        crate::manual_seed(0);
         let opts = (Kind::Float, Device::Cpu);
+        // Deterministic stand-ins for N(0, 1) draws (the tests of a binary share libtorch's global RNG).
+        let mut seed = 0.0;
+        let mut randn = |shape: &[i64]| {
+            seed += 1.0;
+            let n: i64 = shape.iter().product();
+            ((Tensor::arange(n, opts) + seed * 1000.0) * 12.9898).sin().multiply_scalar(43758.5453).frac().view(shape)
+                * 3.4641
+                - 1.7320
+        };
         // Rows of very different magnitude, and inputs with two wide channels (as a ViT's normalised
         // activations have): the two rescalings must keep the small rows and the narrow channels accurate.
-        let w = Tensor::randn([96, 64], opts) * Tensor::linspace(0.01, 1.0, 96, opts).unsqueeze(1);
-        let b = Tensor::randn([96], opts) * 0.1;
+        let w = randn(&[96, 64]) * Tensor::linspace(0.01, 1.0, 96, opts).unsqueeze(1);
+        let b = randn(&[96]) * 0.1;
         let wide = Tensor::ones([64], opts).index_fill(0, &Tensor::from_slice(&[3i64, 40]), 20.0);
-        let calib = Tensor::randn([4, 20, 64], opts).clamp(-3.5, 3.5) * &wide;
+        let calib = randn(&[4, 20, 64]) * &wide;
         let mut obs = Observer::default();
         obs.record(&calib, &calib.linear(&w, Some(&b)));
         let q = Int8Linear::new(&w, Some(&b), &obs.ranges().unwrap()).unwrap();
-        let x = Tensor::randn([2, 20, 64], opts).clamp(-3.0, 3.0) * &wide;
+        let x = randn(&[2, 20, 64]) * 0.9 * &wide;
         let (want, got) = (x.linear(&w, Some(&b)), q.forward(&x));
         assert_eq!(got.size(), want.size());
         let rel = |a: &Tensor, b: &Tensor| (a - b).norm().double_value(&[]) / b.norm().double_value(&[]);
         let e = rel(&got, &want);
         assert!(e > 1e-5, "the int8 path returned the f32 result ({e})");
         // Plain per-tensor quantisation of input, weight and output (what the kernel does without the two
-        // rescalings), emulated in f32: the rescalings must beat it clearly.
+        // rescalings), emulated in f32: the rescalings share the 256 levels between the rows, so the small rows
+        // must come out far better than there, at a small cost to the large ones.
         let fake = |t: &Tensor, r: Range, levels: f64| {
             let (lo, hi) = ((r.min as f64).min(0.0), (r.max as f64).max(0.0));
             let step = (hi - lo) / levels;
@@ -246,7 +255,7 @@ mod tests {
         let naive =
             fake(&fake(&x, span(&calib), 255.0).linear(&wq, Some(&b)), span(&calib.linear(&w, Some(&b))), 255.0);
         let e_naive = rel(&naive, &want);
-        assert!(e < 0.08 && e < 0.9 * e_naive, "int8 relative error {e}, plain per-tensor {e_naive}");
+        assert!(e < 0.03 && e < 2.0 * e_naive, "int8 relative error {e}, plain per-tensor {e_naive}");
         // The smallest rows (1 % of the largest) stay accurate relative to their own size.
         let small = rel(&got.narrow(-1, 0, 8), &want.narrow(-1, 0, 8));
         let small_naive = rel(&naive.narrow(-1, 0, 8), &want.narrow(-1, 0, 8));
