@@ -157,6 +157,8 @@ def main():
     ap.add_argument("--loadgen", default=os.environ.get("WOG_SERVE_BENCH_BIN",
                                                         str(ROOT / "target/debug/wog-serve-bench")))
     a = ap.parse_args()
+    if a.int8 and not a.checkpoint:
+        ap.error("--int8 needs --checkpoint (a run calibrated by `wog quantize`)")
     sys.path.insert(0, str(ROOT / "bench"))
     import tomllib
 
@@ -181,11 +183,14 @@ def main():
             import onnxruntime
 
             cell = {"flops": flops, "onnx_max_abs_diff": diff, "onnxruntime": onnxruntime.__version__, "rounds": []}
-            servers = {mb: Server(a.wog, a.checkpoint, th, mb) for mb in (1, 8)} if a.checkpoint else {}
-            if a.int8:
-                ref_q, run_ort_q = torch_int8(ref), ort_int8(os.path.join(tmp, f"chunk{th}.onnx"), inputs, th)
-                servers["int8"] = Server(a.wog, a.checkpoint, th, 1, "int8")
+            servers = {}
             try:
+                # Started inside the try: a server that fails to start must not leave the others running.
+                for mb in (1, 8) if a.checkpoint else ():
+                    servers[mb] = Server(a.wog, a.checkpoint, th, mb)
+                if a.int8:
+                    ref_q, run_ort_q = torch_int8(ref), ort_int8(os.path.join(tmp, f"chunk{th}.onnx"), inputs, th)
+                    servers["int8"] = Server(a.wog, a.checkpoint, th, 1, "int8")
                 for r in range(a.rounds):
                     # Each engine's idle worker threads (libgomp's, onnxruntime's) spin for a while after work: a
                     # pause between the phases keeps one from taking the cores of the next.
