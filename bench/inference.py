@@ -156,7 +156,15 @@ def main():
     ap.add_argument("--wog", default=os.environ.get("WOG_BIN", str(ROOT / "target/debug/wog")))
     ap.add_argument("--loadgen", default=os.environ.get("WOG_SERVE_BENCH_BIN",
                                                         str(ROOT / "target/debug/wog-serve-bench")))
+    ap.add_argument("--render", action="store_true", help="only rewrite --out from its .json (after a change of "
+                                                            "the report's layout; no timing)")
     a = ap.parse_args()
+    if a.render:
+        out = ROOT / a.out
+        raw = json.loads(out.with_suffix(".json").read_text())
+        keep = out.read_text().partition("\n## Reading")[1:] if out.exists() else ("", "")
+        out.write_text(report(raw, argparse.Namespace(**raw["args"])) + "".join(keep))
+        return
     if a.int8 and not a.checkpoint:
         ap.error("--int8 needs --checkpoint (a run calibrated by `wog quantize`)")
     sys.path.insert(0, str(ROOT / "bench"))
@@ -328,7 +336,8 @@ def int8_report(rounds, flops, peak, whole, ort, torch_f32) -> str:
           f"| PyTorch, vision tower dynamic int8 (`quantize_dynamic`) | {spread(tq)} | {ratio(qw, tq)} |",
           f"| onnxruntime f32 | {spread(ort)} | {ratio(qw, ort)} |",
           f"| onnxruntime dynamic int8 (`quantize_dynamic`, every MatMul) | {spread(oq)} | {ratio(qw, oq)} |",
-          f"| `wog serve --dtype int8`, 1 client, p50 round trip | {spread(s1)} | {ratio(qw, s1)} |"]
+          f"| `wog serve --dtype int8`, 1 client, p50 round trip | {spread(s1)} | {ratio(qw, s1)} |",
+          f"| … of which the server's forward pass | {spread([r['serve_int8']['policy_p50_ms'] for r in rounds])} | |"]
     return "\n".join(md)
 
 
