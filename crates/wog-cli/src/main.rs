@@ -106,7 +106,7 @@ enum Cmd {
         #[arg(long, default_value = "cpu")]
         device: String,
         /// Inference dtype: f32 (the default here, so a one-off answer is the same on every machine), bf16
-        /// (autocast) or auto, as `wog serve --dtype`.
+        /// (autocast), int8 (after `wog quantize`) or auto, as `wog serve --dtype`.
         #[arg(long, default_value = "f32")]
         dtype: String,
         /// Seed of the sampler's initial noise (default: the seed a fresh `wog serve` gives its first request).
