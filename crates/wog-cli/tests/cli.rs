@@ -293,6 +293,22 @@ fn train_eval_only_scores_a_checkpoint_on_held_out_data_and_writes_nothing() {
     assert!(!out.exists(), "--eval-only created {}", out.display());
 }
 
+/// `wog act --seed 3 --prompt push` on `png` in `dtype`.
+fn act_seed3(ck: &Path, png: &Path, dtype: &str) -> Output {
+    let (ck, png) = (ck.to_str().unwrap(), png.to_str().unwrap());
+    wog(&["act", "--checkpoint", ck, "--image", png, "--prompt", "push", "--seed", "3", "--dtype", dtype])
+}
+
+/// The chunk `wog act` printed, row after row.
+fn actions(out: Output) -> Vec<f64> {
+    serde_json::from_str::<serde_json::Value>(ok(out, "wog act").trim()).unwrap()["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect::<Vec<_>>())
+        .collect()
+}
+
 /// Issue 15: `wog act` answers through the library's `TrainedPolicy`, and that is the computation `wog act` ran
 /// before it existed (the model's seeded sampler, then the checkpoint's un-normalisation): equal to the last bit.
 #[test]
@@ -305,26 +321,7 @@ fn wog_act_is_the_library_trained_policy_and_the_seeded_sampler() {
     std::fs::write(ck.join("norm_stats.json"), norm.to_string()).unwrap();
     let png = ck.parent().unwrap().join("x.png");
     write_png(&png, 32, 32);
-    let out = ok(
-        wog(&[
-            "act",
-            "--checkpoint",
-            ck.to_str().unwrap(),
-            "--image",
-            png.to_str().unwrap(),
-            "--prompt",
-            "push",
-            "--seed",
-            "3",
-        ]),
-        "wog act",
-    );
-    let printed: Vec<f32> = serde_json::from_str::<serde_json::Value>(out.trim()).unwrap()["actions"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect::<Vec<_>>())
-        .collect();
+    let printed: Vec<f32> = actions(act_seed3(&ck, &png, "f32")).into_iter().map(|x| x as f32).collect();
 
     let img = wog_serve::ImageU8::load(&png).unwrap();
     let obs = wog_serve::Observation { noise_seed: Some(3), ..wog_serve::Observation::new(img.clone(), "push") };
@@ -355,29 +352,7 @@ fn quantize_calibrates_and_int8_acts_close_to_f32() {
     let png = dir.join("x.png");
     write_png(&png, 32, 32);
     let ck_s = ck.to_str().unwrap();
-    let act = |dtype: &str| {
-        wog(&[
-            "act",
-            "--checkpoint",
-            ck_s,
-            "--image",
-            png.to_str().unwrap(),
-            "--prompt",
-            "push",
-            "--seed",
-            "3",
-            "--dtype",
-            dtype,
-        ])
-    };
-    let chunk = |out: Output| -> Vec<f64> {
-        serde_json::from_str::<serde_json::Value>(ok(out, "wog act").trim()).unwrap()["actions"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect::<Vec<_>>())
-            .collect()
-    };
+    let act = |dtype: &str| act_seed3(&ck, &png, dtype);
     let uncalibrated = act("int8");
     assert!(!uncalibrated.status.success(), "int8 without a calibration must fail");
     let err = String::from_utf8_lossy(&uncalibrated.stderr);
@@ -394,7 +369,7 @@ fn quantize_calibrates_and_int8_acts_close_to_f32() {
     // dinov2-tiny: 2 layers x (query, key, value, output, fc1, fc2).
     assert_eq!(layers.len(), 12, "{layers:?}");
 
-    let (f32_chunk, int8_chunk) = (chunk(act("f32")), chunk(act("int8")));
+    let (f32_chunk, int8_chunk) = (actions(act("f32")), actions(act("int8")));
     assert_eq!(f32_chunk.len(), int8_chunk.len());
     let diff: f64 = f32_chunk.iter().zip(&int8_chunk).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
     let norm: f64 = f32_chunk.iter().map(|a| a * a).sum::<f64>().sqrt();
