@@ -3,21 +3,22 @@
 //! static post-training quantisation takes.
 //!
 //! What the kernel computes, and what this module adds around it:
-//! - **weights**: the op takes one scale per tensor. Each output row `n` is first divided by its own max |w|
-//!   (`col[n]`), so every row spans the full int8 range (as per-channel quantisation would); the kernel's output is
-//!   multiplied by `col` again afterwards, which undoes the division exactly.
-//! - **activations**: the input and the (equalised) output are quantised to u8 at *static* ranges, measured by
-//!   running the f32 layer on real inputs first ([`Observer`], [`Int8Ranges`]): a policy is calibrated once on a
-//!   few dozen frames of its own data (`wog quantize`), then acts with those ranges.
+//! - **weights**: s8 with one scale per tensor; **activations**: u8 with one scale and zero point per tensor, for the
+//!   input *and* the output (the kernel requantises its result before returning f32).
+//! - the ranges are *static*, measured by running the f32 layer on real inputs first ([`Observer`],
+//!   [`Int8Ranges`]): a policy is calibrated once on a few dozen frames of its own data (`wog quantize`), then acts
+//!   with those ranges;
+//! - two exact rescalings make the per-tensor kernel behave per channel ([`Int8Linear`]): SmoothQuant's migration
+//!   of the inputs' channel spread into the weights, and a per-row scale shared by the weight and output levels.
 //!
-//! The result differs from f32 by the rounding of both activations to 256 levels (about 1–2 % relative error
-//! per layer on ViT shapes); it is an opt-in inference dtype whose closed-loop effect is measured, never the
+//! The result differs from f32 by that rounding: DINOv2-S's features come out 6.5 % (relative L2) from f32's
+//! (BENCHMARKS.md, inference). It is an opt-in inference dtype whose closed-loop effect is measured, never the
 //! default, and never used while training.
 
 use crate::{Device, Kind, NnError, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
-/// The span of values a tensor took, over every call observed.
+/// A span of values to quantise to u8.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Range {
     pub min: f32,
