@@ -55,3 +55,10 @@ for k, name in NAMES.items():
 print()
 for a, b in (("6k", "full"), ("12k", "6k"), ("12k", "full"), ("oracle", "12k")):
     print(f"{a} - {b}: {fmtd(stats.paired_difference([ten[a]], [ten[b]]))}")
+
+# Eighth session: the 12,000-step recipe's second training seed on the same 100 layouts, and the expert there.
+s1 = load(TEN / "12k-seed1.json")
+print()
+print(f"12k, seed 1: {fmt(stats.suite_interval([s1]))}; " + " ".join(f"{t.removesuffix('-v3')} {100 * s1[i].mean():.0f}" for i, t in enumerate(T)))
+print(f"12k, seeds 0-1 (200 episodes): {fmt(stats.suite_interval([ten['12k'], s1]))}")
+print(f"expert on the same layouts: {fmt(stats.suite_interval([load(TEN / 'expert.json')]))}")
