@@ -140,24 +140,25 @@ pub fn dataset_frames(root: &Path, image_key: Option<&str>, frames: usize, size:
     if eps == 0 || frames == 0 {
         return Err(PolicyError::Checkpoint(format!("{}: no frames to calibrate on", root.display())));
     }
+    let rounds = frames.div_ceil(eps);
     let mut px = Vec::with_capacity(frames * size * size * 3);
     let mut n = 0;
     for k in 0..frames {
         // Frame k of the calibration set: episode k mod E, at a position that walks through each episode.
-        let ep = k % eps;
-        let len = ds.episode_frames(ep, &key).map_err(bad)?.len();
-        if len == 0 {
+        let episode = ds.episode_frames(k % eps, &key).map_err(bad)?;
+        if episode.is_empty() {
             continue;
         }
-        let round = k / eps;
-        let rounds = frames.div_ceil(eps);
-        let idx = ((round as f64 + phase) / rounds as f64 * len as f64) as usize;
-        let img = ds.frame(ep, idx.min(len - 1), &key).map_err(bad)?;
-        let img = if (img.height, img.width) == (size, size) { img } else { img.resize(size, size) };
-        px.extend_from_slice(&img.data);
+        let idx = (((k / eps) as f64 + phase) / rounds as f64 * episode.len() as f64) as usize;
+        let img = &episode[idx.min(episode.len() - 1)];
+        if (img.height, img.width) == (size, size) {
+            px.extend_from_slice(&img.data);
+        } else {
+            px.extend_from_slice(&img.resize(size, size).data);
+        }
         n += 1;
     }
-    Ok(Tensor::from_slice(&px).view([n as i64, size as i64, size as i64, 3]).to_kind(Kind::Uint8))
+    Ok(Tensor::from_slice(&px).view([n as i64, size as i64, size as i64, 3]))
 }
 
 /// How far the int8 towers' features are from f32's on `images` (uint8 [n, H, W, 3]): (relative L2 error,
