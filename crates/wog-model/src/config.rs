@@ -225,6 +225,12 @@ pub struct HeadConfig {
     /// acting from the environment state instead of the image).
     #[serde(default = "yes")]
     pub condition_on_z: bool,
+    /// Whether the DiT also cross-attends the LM's last hidden states at the image positions (the
+    /// `vision_pool`² pooled patches), each embedded by `image_embedder` (lm_dim → hidden), beside z. Off: the
+    /// paper's head, which sees the scene only through the cognition token (one condition token, so each
+    /// block's cross-attention adds one vector that does not depend on the actions).
+    #[serde(default)]
+    pub image_tokens: bool,
 }
 
 fn yes() -> bool {
@@ -266,6 +272,7 @@ impl HeadConfig {
             train_repeats: 1,
             state_dim: None,
             condition_on_z: true,
+            image_tokens: false,
         })
     }
 }

@@ -176,11 +176,15 @@ pub struct DitHead {
     z_embedder: Linear,
     /// state_dim -> hidden, when the head takes a state input.
     state_embedder: Option<Linear>,
+    /// z_dim -> hidden, for the LM's image-position hidden states (`image_tokens`).
+    image_embedder: Option<Linear>,
+    /// How many image tokens the conditions hold (0 without `image_tokens`).
+    image_slots: i64,
     c_embedder: Linear,
     /// [horizon / action_patch, hidden]
     positional_embedding: Tensor,
-    /// [1 (+1 with a state input) + max condition tokens, hidden]: position/type of each condition token
-    /// (z first, then the state, then O^c).
+    /// [1 (+1 with a state input) (+ image tokens) + max condition tokens, hidden]: position/type of each
+    /// condition token (z first, then the state, then the image tokens, then O^c).
     cond_embedding: Tensor,
     blocks: Vec<DitBlock>,
     final_norm: LayerNorm,
@@ -189,19 +193,23 @@ pub struct DitHead {
 }
 
 impl DitHead {
-    /// `z_dim`: width of the VLM's cognition feature; `c_dim`: width of one condition token (32).
-    pub fn new(vs: Path, cfg: &HeadConfig, z_dim: i64, c_dim: i64, max_cond_tokens: i64) -> Self {
+    /// `z_dim`: width of the VLM's cognition feature; `c_dim`: width of one condition token (32);
+    /// `image_tokens`: how many image positions the VLM's LM has (used with `cfg.image_tokens` only).
+    pub fn new(vs: Path, cfg: &HeadConfig, z_dim: i64, c_dim: i64, max_cond_tokens: i64, image_tokens: i64) -> Self {
         let h = cfg.hidden_size;
         let init = Init::Randn { mean: 0.0, stdev: 0.02 };
+        let image_slots = if cfg.image_tokens { image_tokens } else { 0 };
         Self {
             cfg: cfg.clone(),
             x_embedder: Linear::new(&vs / "x_embedder", cfg.action_dim * cfg.action_patch, h, true),
             t_embedder: TimestepEmbedder::new(&vs / "t_embedder", h),
             z_embedder: Linear::new(&vs / "z_embedder", z_dim, h, true),
             state_embedder: cfg.state_dim.map(|d| Linear::new(&vs / "state_embedder", d, h, true)),
+            image_embedder: cfg.image_tokens.then(|| Linear::new(&vs / "image_embedder", z_dim, h, true)),
+            image_slots,
             c_embedder: Linear::new(&vs / "c_embedder", c_dim, h, true),
             positional_embedding: vs.var("positional_embedding", &[Self::tokens(cfg), h], init),
-            cond_embedding: vs.var("cond_embedding", &[Self::fixed_tokens(cfg) + max_cond_tokens, h], init),
+            cond_embedding: vs.var("cond_embedding", &[Self::fixed_tokens(cfg, image_slots) + max_cond_tokens, h], init),
             blocks: (0..cfg.depth)
                 .map(|i| DitBlock::new(&vs / "blocks" / i, h, cfg.num_heads, cfg.mlp_ratio))
                 .collect(),
@@ -212,15 +220,17 @@ impl DitHead {
     }
 
     /// Analytic parameter count (checked against the allocated count in tests).
-    pub fn num_params(cfg: &HeadConfig, z_dim: i64, c_dim: i64, max_cond_tokens: i64) -> u64 {
+    pub fn num_params(cfg: &HeadConfig, z_dim: i64, c_dim: i64, max_cond_tokens: i64, image_tokens: i64) -> u64 {
         let h = cfg.hidden_size;
         let step = cfg.action_dim * cfg.action_patch;
+        let image_slots = if cfg.image_tokens { image_tokens } else { 0 };
         Linear::num_params(step, h, true)
             + TimestepEmbedder::num_params(h)
             + Linear::num_params(z_dim, h, true)
             + cfg.state_dim.map_or(0, |d| Linear::num_params(d, h, true))
+            + if cfg.image_tokens { Linear::num_params(z_dim, h, true) } else { 0 }
             + Linear::num_params(c_dim, h, true)
-            + (Self::tokens(cfg) * h + (Self::fixed_tokens(cfg) + max_cond_tokens) * h) as u64
+            + (Self::tokens(cfg) * h + (Self::fixed_tokens(cfg, image_slots) + max_cond_tokens) * h) as u64
             + cfg.depth as u64 * DitBlock::num_params(h, cfg.mlp_ratio)
             + Linear::num_params(h, 2 * h, true)
             + Linear::num_params(h, step, true)
@@ -231,17 +241,24 @@ impl DitHead {
         cfg.horizon / cfg.action_patch.max(1)
     }
 
-    /// Condition slots before O^c: z and the state token (the embedding table keeps a slot for z even when
-    /// `condition_on_z` is off, so the oracle's checkpoint has the same names and shapes).
-    fn fixed_tokens(cfg: &HeadConfig) -> i64 {
-        1 + cfg.state_dim.is_some() as i64
+    /// Condition slots before O^c: z, the state token and the image tokens (the embedding table keeps a slot
+    /// for z even when `condition_on_z` is off, so the oracle's checkpoint has the same names and shapes).
+    fn fixed_tokens(cfg: &HeadConfig, image_slots: i64) -> i64 {
+        1 + cfg.state_dim.is_some() as i64 + image_slots
     }
 
-    /// Embeds the condition tokens. z [b, z_dim], state [b, state_dim] (a head with `state_dim`),
-    /// oc [b, n, c_dim] (stage I) -> [b, m, hidden]: [z][state][O^c…], z left out when `condition_on_z` is off.
-    pub fn embed_conditions(&self, z: &Tensor, state: Option<&Tensor>, oc: Option<&Tensor>) -> Tensor {
+    /// Embeds the condition tokens. z [b, z_dim], image [b, p, z_dim] (the LM's image positions; used by a head
+    /// with `image_tokens`, which requires it), state [b, state_dim] (a head with `state_dim`), oc [b, n, c_dim]
+    /// (stage I) -> [b, m, hidden]: [z][state][image…][O^c…], z left out when `condition_on_z` is off.
+    pub fn embed_conditions(
+        &self,
+        z: &Tensor,
+        image: Option<&Tensor>,
+        state: Option<&Tensor>,
+        oc: Option<&Tensor>,
+    ) -> Tensor {
         let table = self.cond_embedding.unsqueeze(0);
-        let mut parts = Vec::with_capacity(3);
+        let mut parts = Vec::with_capacity(4);
         if self.cfg.condition_on_z {
             let t = self.z_embedder.forward(z).unsqueeze(1);
             parts.push(&t + table.narrow(1, 0, 1).to_kind(t.kind()));
@@ -250,9 +267,16 @@ impl DitHead {
             let t = emb.forward(&s.to_kind(emb.weight.kind())).unsqueeze(1);
             parts.push(&t + table.narrow(1, 1, 1).to_kind(t.kind()));
         }
+        if let Some(emb) = &self.image_embedder {
+            let image = image.expect("a head with image_tokens embeds the VLM's image positions: pass them");
+            assert_eq!(image.size()[1], self.image_slots, "image tokens: the head was built for {}", self.image_slots);
+            let start = 1 + self.cfg.state_dim.is_some() as i64;
+            let t = emb.forward(image);
+            parts.push(&t + table.narrow(1, start, self.image_slots).to_kind(t.kind()));
+        }
         if let Some(oc) = oc {
             let n = oc.size()[1];
-            let start = Self::fixed_tokens(&self.cfg);
+            let start = Self::fixed_tokens(&self.cfg, self.image_slots);
             let t = self.c_embedder.forward(oc);
             parts.push(&t + table.narrow(1, start, n).to_kind(t.kind()));
         }

@@ -63,7 +63,8 @@ impl Policy {
         let z_dim = vlm.lm_cfg.hidden_size;
         let future = FutureEncoder::new(&root / "future", &cfg.future, &frozen.dims());
         let oc_tokens = cfg.future.qformer.num_queries;
-        let head = DitHead::new(&root / "head", &cfg.head, z_dim, cfg.future.qformer.out_dim, oc_tokens);
+        let image_tokens = vlm.num_lm_image_tokens();
+        let head = DitHead::new(&root / "head", &cfg.head, z_dim, cfg.future.qformer.out_dim, oc_tokens, image_tokens);
         let groups = Self::target_groups(cfg, &frozen);
         let predictor = ConditionPredictor::new(&root / "predictor", &cfg.predictor, z_dim, &groups);
         let policy = Self { cfg: cfg.clone(), vs, vlm, future, head, predictor, frozen };
@@ -179,7 +180,7 @@ impl Policy {
             (Some(f), true) => Some(self.future.forward(f)?),
             _ => None,
         };
-        let cond = self.head.embed_conditions(&out.z, batch.state.as_ref(), oc.as_ref());
+        let cond = self.conditions(&out, batch.state.as_ref(), oc.as_ref());
         let weight = batch.action_mask.to_kind(Kind::Float) * batch.has_actions.to_kind(Kind::Float).unsqueeze(-1);
         let flow = self.head.flow_loss(&batch.actions, &cond, &weight);
         let mut total = &flow * obj.flow_weight;
@@ -376,7 +377,13 @@ impl Policy {
         self.check_state(state, b)?;
         let out = self.vlm.forward(&images, instructions, self.cfg.predictor.last_k)?;
         let state = state.map(|s| s.to_device(self.device()).to_kind(Kind::Float));
-        Ok(self.head.embed_conditions(&out.z, state.as_ref(), None))
+        Ok(self.conditions(&out, state.as_ref(), None))
+    }
+
+    /// The DiT's condition tokens from the VLM's output (z, and its image positions with `head.image_tokens`),
+    /// the state (a head with `state_dim`) and O^c (stage I): [b, m, hidden].
+    pub fn conditions(&self, out: &crate::vlm::VlmOutput, state: Option<&Tensor>, oc: Option<&Tensor>) -> Tensor {
+        self.head.embed_conditions(&out.z, Some(&out.image), state, oc)
     }
 
     /// Parameter count of the trainable store (allocated).
@@ -437,6 +444,10 @@ pub fn count_params(cfg: &PolicyConfig) -> Result<ParamCount> {
         .sum::<Result<i64>>()?;
     let lm_cfg = encoders::lm_config(&cfg.vlm.lm)?;
     let d = lm_cfg.hidden_size;
+    let image_tokens = match cfg.vlm.vision.first() {
+        Some(s) => crate::vlm::lm_image_tokens(encoders::encoder_shape(s, cfg.vlm.image_size)?.1, cfg.vlm.vision_pool),
+        None => 0,
+    };
     let mut dims = Vec::new();
     let mut groups = Vec::new();
     let mut frozen = 0;
@@ -461,7 +472,7 @@ pub fn count_params(cfg: &PolicyConfig) -> Result<ParamCount> {
         lm_head: lm_cfg.num_params() - lm_cfg.num_params_model(),
         cognition: d as u64,
         future: FutureEncoder::num_params(&cfg.future, &dims),
-        head: DitHead::num_params(&cfg.head, d, cfg.future.qformer.out_dim, cfg.future.qformer.num_queries),
+        head: DitHead::num_params(&cfg.head, d, cfg.future.qformer.out_dim, cfg.future.qformer.num_queries, image_tokens),
         predictor: ConditionPredictor::num_params(&cfg.predictor, d, &groups),
         frozen,
     })

@@ -105,6 +105,15 @@ impl Projector {
     }
 }
 
+/// Image tokens the LM sees for a tower grid of `tower_tokens` patches pooled to `pool`² (what
+/// [`wog_nn::layers::pool_token_grid`] returns: a grid no larger than `pool` is kept).
+pub fn lm_image_tokens(tower_tokens: i64, pool: Option<i64>) -> i64 {
+    match pool {
+        Some(g) if g * g < tower_tokens => g * g,
+        _ => tower_tokens,
+    }
+}
+
 /// What the VLM gives the rest of the policy.
 #[derive(Debug)]
 pub struct VlmOutput {
@@ -112,6 +121,9 @@ pub struct VlmOutput {
     pub z: Tensor,
     /// [b, k, lm_dim]: the last k positions of the last hidden states (k = predictor.last_k).
     pub tail: Tensor,
+    /// [b, p, lm_dim]: the last hidden states at the p image positions (what the DiT cross-attends beside z
+    /// with `head.image_tokens`).
+    pub image: Tensor,
 }
 
 pub struct Vlm {
@@ -160,9 +172,14 @@ impl Vlm {
         })
     }
 
-    /// Number of image tokens the LM sees.
+    /// Number of patch tokens the towers give (before `vision_pool`).
     pub fn num_image_tokens(&self) -> i64 {
         self.vision[0].num_tokens(self.cfg.image_size, self.cfg.image_size)
+    }
+
+    /// Number of image tokens the LM sees (after `vision_pool`).
+    pub fn num_lm_image_tokens(&self) -> i64 {
+        lm_image_tokens(self.num_image_tokens(), self.cfg.vision_pool)
     }
 
     /// Width of the fused tower features the projector takes.
@@ -227,8 +244,11 @@ impl Vlm {
         let cog = self.cognition_token.to_kind(img.kind());
         let mut seqs = Vec::with_capacity(b as usize);
         let mut mask = vec![0i64; (b * total) as usize];
+        // Row i's image tokens sit after its left padding: flat positions i·total + pad_i + j.
+        let mut image_rows = Vec::with_capacity((b * p) as usize);
         for (i, row) in ids.iter().enumerate() {
             let pad = max_len - row.len() as i64;
+            image_rows.extend((0..p).map(|j| i as i64 * total + pad + j));
             let text = self.lm.embed(&Tensor::from_slice(row).to_device(device).unsqueeze(0)).to_kind(img.kind());
             let mut parts = Vec::with_capacity(4);
             if pad > 0 {
@@ -248,7 +268,9 @@ impl Vlm {
         let h = out.last_hidden_state;
         let z = h.select(1, total - 1);
         let tail = h.narrow(1, total - last_k, last_k);
-        Ok(VlmOutput { z, tail })
+        let rows = Tensor::from_slice(&image_rows).to_device(device);
+        let image = h.reshape([b * total, d]).index_select(0, &rows).view([b, p, d]);
+        Ok(VlmOutput { z, tail, image })
     }
 
     /// Analytic parameter count of the projector + LM + cognition token (towers report their own).

@@ -31,9 +31,10 @@ fn follows_conditions(action_patch: i64) {
         train_repeats: 1,
         state_dim: None,
         condition_on_z: true,
+        image_tokens: false,
     };
     let vs = VarStore::new(Device::Cpu);
-    let head = DitHead::new(vs.root(), &cfg, 4, 32, 0);
+    let head = DitHead::new(vs.root(), &cfg, 4, 32, 0, 0);
     let mut opt = common::Adam::new(vs.trainable_variables(), 2e-3);
     let dirs = Tensor::from_slice(&[0.8f32, 0.0, -0.8, 0.0, 0.0, 0.8, 0.0, -0.8]).view([4, 2]);
     let mut last = vec![];
@@ -41,7 +42,7 @@ fn follows_conditions(action_patch: i64) {
         let k = Tensor::randint(4, [64], (Kind::Int64, Device::Cpu));
         let z = Tensor::eye(4, (Kind::Float, Device::Cpu)).index_select(0, &k);
         let a = dirs.index_select(0, &k).unsqueeze(1).expand([64, 16, 2], false).contiguous();
-        let cond = head.embed_conditions(&z, None, None);
+        let cond = head.embed_conditions(&z, None, None, None);
         let loss = head.flow_loss(&a, &cond, &Tensor::ones([64, 16], (Kind::Float, Device::Cpu)));
         opt.zero_grad();
         loss.backward();
@@ -55,7 +56,7 @@ fn follows_conditions(action_patch: i64) {
     assert!(l < 0.08, "the head ignores its condition: loss {l}");
     // Integrated from the noise mean (sample_noise = 0), each condition's chunk lands on its own direction.
     let z = Tensor::eye(4, (Kind::Float, Device::Cpu));
-    let cond = head.embed_conditions(&z, None, None);
+    let cond = head.embed_conditions(&z, None, None, None);
     let zero = Tensor::zeros([4, 16, 2], (Kind::Float, Device::Cpu));
     let chunk = wog_nn::no_grad(|| head.sample_from(&cond, &zero, 10)).mean_dim(1, false, Kind::Float);
     let err = f64::try_from((chunk - &dirs).abs().max()).unwrap();

@@ -28,12 +28,13 @@ fn rectified_flow_learns_a_gaussian_mixture() {
         train_repeats: 1,
         state_dim: None,
         condition_on_z: true,
+        image_tokens: false,
     };
     let vs = VarStore::new(Device::Cpu);
-    let head = DitHead::new(vs.root(), &cfg, 8, 32, 0);
+    let head = DitHead::new(vs.root(), &cfg, 8, 32, 0, 0);
     let mut opt = common::Adam::new(vs.trainable_variables(), 2e-3);
     let z = Tensor::zeros([256, 8], (Kind::Float, Device::Cpu));
-    let cond = |b: i64| head.embed_conditions(&z.narrow(0, 0, b), None, None);
+    let cond = |b: i64| head.embed_conditions(&z.narrow(0, 0, b), None, None, None);
     for _ in 0..1500 {
         let a = mixture(256).unsqueeze(1);
         let loss = head.flow_loss(&a, &cond(256), &Tensor::ones([256, 1], (Kind::Float, Device::Cpu)));

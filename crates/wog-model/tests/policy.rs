@@ -23,7 +23,7 @@ fn every_module_has_the_documented_shapes() {
     assert_eq!(feats[0].size(), vec![3, 4, 16, 32], "dino-tiny: 4 frames × 4×4 patches × 32");
     let oc = p.future.forward(&feats).unwrap();
     assert_eq!(oc.size(), vec![3, 16, 32], "O^c is N×D = 16×32");
-    let cond = p.head.embed_conditions(&out.z, None, Some(&oc));
+    let cond = p.head.embed_conditions(&out.z, None, None, Some(&oc));
     assert_eq!(cond.size(), vec![3, 17, 64], "[z; O^c]");
     let v = p.head.velocity(&b.actions, &Tensor::rand([3], (Kind::Float, Device::Cpu)), &cond);
     assert_eq!(v.size(), vec![3, 16, 2]);
@@ -46,7 +46,43 @@ fn analytic_parameter_counts_match_the_allocated_ones() {
     let mut cfg = tiny();
     cfg.head.action_patch = 4;
     cfg.head.state_dim = Some(5);
+    counts_match(cfg.clone());
+    // ... and one that cross-attends the LM's image positions, with and without pooling.
+    cfg.head.image_tokens = true;
+    counts_match(cfg.clone());
+    cfg.vlm.vision_pool = Some(2);
     counts_match(cfg);
+}
+
+#[test]
+fn image_tokens_are_each_rows_image_positions_whatever_its_padding() {
+    let mut cfg = tiny();
+    cfg.head.image_tokens = true;
+    cfg.vlm.vision_pool = Some(2);
+    // The bare instruction (the preset's template would truncate both prompts to the same 40 bytes).
+    cfg.vlm.prompt = "{instruction}".into();
+    let p = Policy::new(&cfg, Device::Cpu, 0).unwrap();
+    let _g = wog_nn::no_grad_guard();
+    let b = batch(&cfg, 2);
+    // Prompts of different lengths: the shorter row is left-padded in the batch.
+    let instructions = vec!["pick".to_string(), "pick the red cup up off the table".to_string()];
+    let out = p.vlm.forward(&b.images, &instructions, 4).unwrap();
+    let d = p.vlm.lm_cfg.hidden_size;
+    assert_eq!(out.image.size(), vec![2, 4, d], "a 2×2 pool: 4 image tokens per row");
+    for i in 0..2 {
+        let alone = p.vlm.forward(&b.images.narrow(0, i, 1), &instructions[i as usize..=i as usize], 4).unwrap();
+        let row = out.image.narrow(0, i, 1);
+        assert!(row.allclose(&alone.image, 1e-4, 1e-5, false), "row {i}: not its image positions");
+        assert!(out.z.narrow(0, i, 1).allclose(&alone.z, 1e-4, 1e-5, false));
+    }
+    // The image positions are not the cognition token's, and the head takes all of them beside z.
+    assert!(!out.image.select(1, 3).allclose(&out.z, 1e-3, 1e-3, false));
+    let cond = p.conditions(&out, None, None);
+    assert_eq!(cond.size(), vec![2, 5, cfg.head.hidden_size], "[z; 4 image tokens]");
+    let img = Tensor::zeros([32, 32, 3], (Kind::Uint8, Device::Cpu));
+    assert_eq!(p.act(&img, "pick the cup").unwrap().size(), vec![16, 2]);
+    let l = p.loss(&b, &Objective::vanilla()).unwrap();
+    assert!(l.total.double_value(&[]).is_finite());
 }
 
 #[test]
@@ -83,7 +119,7 @@ fn paper_presets_have_the_published_sizes() {
     let mut prev = 0;
     for s in ["S", "B", "L"] {
         let h = wog_model::config::HeadConfig::cogact(s, 7).unwrap();
-        let n = wog_model::head::DitHead::num_params(&h, 4096, 32, 16);
+        let n = wog_model::head::DitHead::num_params(&h, 4096, 32, 16, 0);
         assert!(n > prev, "DiT-{s}: {n}");
         prev = n;
     }

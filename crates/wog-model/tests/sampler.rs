@@ -12,7 +12,7 @@ fn head(action_patch: i64) -> (VarStore, DitHead) {
     let cfg =
         HeadConfig { hidden_size: 64, depth: 3, num_heads: 4, action_patch, ..HeadConfig::cogact("S", 4).unwrap() };
     let vs = VarStore::new(Device::Cpu);
-    let head = DitHead::new(vs.root(), &cfg, 24, 32, 16);
+    let head = DitHead::new(vs.root(), &cfg, 24, 32, 16, 0);
     wog_nn::no_grad(|| {
         for (_, mut v) in vs.variables() {
             let r = v.randn_like() * 0.08;
@@ -39,7 +39,7 @@ fn check(action_patch: i64, oc_tokens: Option<i64>) {
     let (_vs, head) = head(action_patch);
     let z = Tensor::randn([3, 24], (Kind::Float, Device::Cpu));
     let oc = oc_tokens.map(|n| Tensor::randn([3, n, 32], (Kind::Float, Device::Cpu)));
-    let cond = head.embed_conditions(&z, None, oc.as_ref());
+    let cond = head.embed_conditions(&z, None, None, oc.as_ref());
     let noise = Tensor::randn([3, 16, 4], (Kind::Float, Device::Cpu));
     let (ours, want) = wog_nn::no_grad(|| (head.sample_from(&cond, &noise, 10), reference(&head, &cond, &noise, 10)));
     let diff = f64::try_from((&ours - &want).abs().max()).unwrap();

@@ -121,7 +121,7 @@ pub fn chunk_breakdown(policy: Policy, reps: usize, kind: Kind) -> Result<Vec<(S
                 let last_k = cfg.predictor.last_k;
                 let out = policy.vlm.forward_features(&feats, std::slice::from_ref(&instruction), last_k)?;
                 mark(&mut lap);
-                let cond = policy.head.embed_conditions(&out.z, None, None);
+                let cond = policy.conditions(&out, None, None);
                 mark(&mut lap);
                 let plan = policy.head.plan(&cond, steps);
                 mark(&mut lap);

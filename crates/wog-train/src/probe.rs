@@ -165,7 +165,7 @@ pub fn run(
                     .view([len as i64, d])
                     .to_device(device)
             });
-            let cond = policy.head.embed_conditions(&out.z, state.as_ref(), None);
+            let cond = policy.conditions(&out, state.as_ref(), None);
             let seeds: Vec<u64> = (start..start + len).map(|i| seed.wrapping_add(i as u64)).collect();
             let noise = policy.chunk_noise(&seeds);
             samples.push(
