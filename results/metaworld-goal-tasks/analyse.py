@@ -62,3 +62,19 @@ print()
 print(f"12k, seed 1: {fmt(stats.suite_interval([s1]))}; " + " ".join(f"{t.removesuffix('-v3')} {100 * s1[i].mean():.0f}" for i, t in enumerate(T)))
 print(f"12k, seeds 0-1 (200 episodes): {fmt(stats.suite_interval([ten['12k'], s1]))}")
 print(f"expert on the same layouts: {fmt(stats.suite_interval([load(TEN / 'expert.json')]))}")
+
+# Ninth session: the same recipe with the DiT cross-attending the LM's image positions beside z
+# (`model_patch.head.image_tokens = true`), training seed 0, on the same 100 layouts as the 12k seed-0 run.
+img = TEN / "12k-image-seed0.json"
+if img.exists():
+    x = load(img)
+    print()
+    print(f"12k + image tokens, seed 0: {fmt(stats.suite_interval([x]))}; "
+          + " ".join(f"{t.removesuffix('-v3')} {100 * x[i].mean():.0f}" for i, t in enumerate(T)))
+    print(f"12k + image tokens - 12k, seed 0, paired: {fmtd(stats.paired_difference([x], [ten['12k']]))}")
+    goal = [0, 1, 2]
+    for name, idx in (("goal tasks", goal), ("the other seven", [i for i in range(len(T)) if i not in goal])):
+        a = sum(x[i].sum() for i in idx)
+        b = sum(ten["12k"][i].sum() for i in idx)
+        n = sum(len(x[i]) for i in idx)
+        print(f"  {name}: {a:.0f} vs {b:.0f} of {n}")
