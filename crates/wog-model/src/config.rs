@@ -228,7 +228,8 @@ pub struct HeadConfig {
     /// Whether the DiT also cross-attends the LM's last hidden states at the image positions (the
     /// `vision_pool`² pooled patches), each embedded by `image_embedder` (lm_dim → hidden), beside z. Off: the
     /// paper's head, which sees the scene only through the cognition token (one condition token, so each
-    /// block's cross-attention adds one vector that does not depend on the actions).
+    /// block's cross-attention adds one vector that does not depend on the actions). Measured on Meta-World's
+    /// ten tasks (RESULTS.md, ninth session): no gain there (−1.0 [−7, +4] points, one seed).
     #[serde(default)]
     pub image_tokens: bool,
 }
