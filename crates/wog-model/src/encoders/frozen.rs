@@ -15,6 +15,9 @@ struct Frozen {
     name: String,
     enc: FrozenKind,
     image_size: i64,
+    /// What decides its features besides the weights (architecture, resolution, block read): part of the
+    /// feature cache's key, so a cache built at another resolution is never read as this one's.
+    features: String,
 }
 
 enum FrozenKind {
@@ -51,7 +54,9 @@ impl FrozenEncoders {
                 _ => FrozenKind::PerFrame(build_encoder(path, spec)?),
             };
             load_encoder_weights(&vs, &format!("encoders.{}.", spec.name), spec)?;
-            encs.push(Frozen { name: spec.name.clone(), enc, image_size: spec.image_size.unwrap_or(default_size) });
+            let image_size = spec.image_size.unwrap_or(default_size);
+            let features = format!("{} {image_size}px second_to_last={}", spec.arch, spec.second_to_last);
+            encs.push(Frozen { name: spec.name.clone(), enc, image_size, features });
         }
         let mut vs = vs;
         vs.freeze();
@@ -66,11 +71,13 @@ impl FrozenEncoders {
         Self::new(&cfg.future, cfg.vlm.image_size, device)
     }
 
-    /// (encoder name, weights fingerprint) when the branch has exactly one per-frame encoder: the key
-    /// of its feature cache.
+    /// (encoder name, fingerprint of its weights, architecture, resolution and block) when the branch has
+    /// exactly one per-frame encoder: the key of its feature cache.
     pub fn cache_key(&self) -> Option<(String, String)> {
         match self.encs.as_slice() {
-            [e] if matches!(e.enc, FrozenKind::PerFrame(_)) => Some((e.name.clone(), self.fingerprint.clone())),
+            [e] if matches!(e.enc, FrozenKind::PerFrame(_)) => {
+                Some((e.name.clone(), wog_nn::params::fingerprint_parts(&[&self.fingerprint, &e.features])))
+            }
             _ => None,
         }
     }
