@@ -191,6 +191,12 @@ pub fn run(
             let y = env.narrow(1, t.from as i64, (t.to - t.from) as i64);
             r2.push((t.name.clone(), ridge_r2(&x, &y, &fit)?));
         }
+        // The same within each task: over several tasks a target that sits in task-specific places (the goal)
+        // is scored high by any input that knows the task, found or not.
+        for t in targets {
+            let y = env.narrow(1, t.from as i64, (t.to - t.from) as i64);
+            r2.push((format!("{}, per task", t.name), ridge_r2_within(&x, &y, &fit, &fr.instructions)?));
+        }
         rows.push(ProbeRow { input: name.into(), dim: x.size()[1] as usize, r2 });
     }
     let actions = match norm {
@@ -280,6 +286,30 @@ pub fn ridge_r2(x: &Tensor, y: &Tensor, fit: &[bool]) -> Result<f64> {
     score(&xf, &yf, &xt, &yt, best.1)
 }
 
+/// [`ridge_r2`] within each group of rows (a task: one instruction), averaged over the groups whose target varies
+/// and that have rows on both sides of the split; NaN when none has.
+pub fn ridge_r2_within(x: &Tensor, y: &Tensor, fit: &[bool], groups: &[String]) -> Result<f64> {
+    let mut names: Vec<&String> = groups.iter().collect();
+    names.sort();
+    names.dedup();
+    let (mut sum, mut count) = (0.0, 0usize);
+    for g in names {
+        let rows: Vec<i64> = (0..groups.len()).filter(|&i| &groups[i] == g).map(|i| i as i64).collect();
+        let f: Vec<bool> = rows.iter().map(|&i| fit[i as usize]).collect();
+        let fitted = f.iter().filter(|&&b| b).count();
+        if fitted < 4 || fitted == f.len() {
+            continue;
+        }
+        let idx = Tensor::from_slice(&rows);
+        let r = ridge_r2(&x.index_select(0, &idx), &y.index_select(0, &idx), &f)?;
+        if r.is_finite() {
+            sum += r;
+            count += 1;
+        }
+    }
+    Ok(if count == 0 { f64::NAN } else { sum / count as f64 })
+}
+
 /// Indices of the rows where `mask` equals `want`, as an index tensor.
 fn rows_where(mask: &[bool], want: bool) -> Tensor {
     let v: Vec<i64> = mask.iter().enumerate().filter(|(_, &m)| m == want).map(|(i, _)| i as i64).collect();
@@ -365,7 +395,7 @@ pub fn markdown(r: &ProbeReport) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::ridge_r2;
+    use super::{ridge_r2, ridge_r2_within};
     use wog_nn::{Device, Kind, Tensor};
 
     #[test]
@@ -382,5 +412,23 @@ mod tests {
         // No input: the fit half's mean, R² ≈ 0.
         let none = Tensor::zeros([400, 0], o);
         assert!(ridge_r2(&none, &y, &fit).unwrap().abs() < 0.05);
+    }
+
+    #[test]
+    fn the_per_task_r2_does_not_credit_an_input_that_only_knows_the_task() {
+        wog_nn::manual_seed(1);
+        let o = (Kind::Double, Device::Cpu);
+        let n = 400;
+        // Four tasks; the target sits at a task-specific offset plus a within-task part that `signal` carries.
+        let task = Tensor::arange(n, (Kind::Int64, Device::Cpu)).remainder(4);
+        let groups: Vec<String> = Vec::<i64>::try_from(&task).unwrap().iter().map(|t| format!("task {t}")).collect();
+        let signal = Tensor::randn([n, 1], o);
+        let y = task.to_kind(Kind::Double).unsqueeze(1) * 10.0 + &signal;
+        let knows_task = Tensor::one_hot(&task, 4).to_kind(Kind::Double);
+        let fit: Vec<bool> = (0..n).map(|i| (i / 4) % 2 == 0).collect();
+        assert!(ridge_r2(&knows_task, &y, &fit).unwrap() > 0.95, "over all rows the task alone explains it");
+        assert!(ridge_r2_within(&knows_task, &y, &fit, &groups).unwrap().abs() < 0.1, "within a task it explains nothing");
+        let both = Tensor::cat(&[knows_task, signal], 1);
+        assert!(ridge_r2_within(&both, &y, &fit, &groups).unwrap() > 0.95, "the within-task part is found");
     }
 }
