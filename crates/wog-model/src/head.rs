@@ -209,7 +209,11 @@ impl DitHead {
             image_slots,
             c_embedder: Linear::new(&vs / "c_embedder", c_dim, h, true),
             positional_embedding: vs.var("positional_embedding", &[Self::tokens(cfg), h], init),
-            cond_embedding: vs.var("cond_embedding", &[Self::fixed_tokens(cfg, image_slots) + max_cond_tokens, h], init),
+            cond_embedding: vs.var(
+                "cond_embedding",
+                &[Self::fixed_tokens(cfg, image_slots) + max_cond_tokens, h],
+                init,
+            ),
             blocks: (0..cfg.depth)
                 .map(|i| DitBlock::new(&vs / "blocks" / i, h, cfg.num_heads, cfg.mlp_ratio))
                 .collect(),
@@ -270,7 +274,7 @@ impl DitHead {
         if let Some(emb) = &self.image_embedder {
             let image = image.expect("a head with image_tokens embeds the VLM's image positions: pass them");
             assert_eq!(image.size()[1], self.image_slots, "image tokens: the head was built for {}", self.image_slots);
-            let start = 1 + self.cfg.state_dim.is_some() as i64;
+            let start = Self::fixed_tokens(&self.cfg, 0);
             let t = emb.forward(image);
             parts.push(&t + table.narrow(1, start, self.image_slots).to_kind(t.kind()));
         }

@@ -472,7 +472,13 @@ pub fn count_params(cfg: &PolicyConfig) -> Result<ParamCount> {
         lm_head: lm_cfg.num_params() - lm_cfg.num_params_model(),
         cognition: d as u64,
         future: FutureEncoder::num_params(&cfg.future, &dims),
-        head: DitHead::num_params(&cfg.head, d, cfg.future.qformer.out_dim, cfg.future.qformer.num_queries, image_tokens),
+        head: DitHead::num_params(
+            &cfg.head,
+            d,
+            cfg.future.qformer.out_dim,
+            cfg.future.qformer.num_queries,
+            image_tokens,
+        ),
         predictor: ConditionPredictor::num_params(&cfg.predictor, d, &groups),
         frozen,
     })

@@ -427,7 +427,10 @@ mod tests {
         let knows_task = Tensor::one_hot(&task, 4).to_kind(Kind::Double);
         let fit: Vec<bool> = (0..n).map(|i| (i / 4) % 2 == 0).collect();
         assert!(ridge_r2(&knows_task, &y, &fit).unwrap() > 0.95, "over all rows the task alone explains it");
-        assert!(ridge_r2_within(&knows_task, &y, &fit, &groups).unwrap().abs() < 0.1, "within a task it explains nothing");
+        assert!(
+            ridge_r2_within(&knows_task, &y, &fit, &groups).unwrap().abs() < 0.1,
+            "within a task it explains nothing"
+        );
         let both = Tensor::cat(&[knows_task, signal], 1);
         assert!(ridge_r2_within(&both, &y, &fit, &groups).unwrap() > 0.95, "the within-task part is found");
     }
