@@ -117,7 +117,9 @@ def test_report_page_shows_table_chart_and_playable_videos_in_chromium(tmp_path,
     page = Page(page_path.resolve().as_uri(), tmp_path / "profile")
     try:
         deadline = time.monotonic() + 60
-        while page.js("document.readyState") != "complete":
+        # The tab lists the report's URL as soon as its navigation starts, while the document may still be the
+        # initial about:blank one (already "complete"): wait for the report's own document to finish loading.
+        while page.js("location.protocol + ' ' + document.readyState") != "file: complete":
             assert time.monotonic() < deadline
             time.sleep(0.2)
         # The success table: a header row and the condition's row, with the tasks as columns.
