@@ -232,6 +232,12 @@ pub struct HeadConfig {
     /// ten tasks (RESULTS.md, ninth session): no gain there (−1.0 [−7, +4] points, one seed).
     #[serde(default)]
     pub image_tokens: bool,
+    /// Whether the global conditions (the embedded z and state tokens, summed) also drive every block's adaLN
+    /// beside τ, as DiT conditions on its class. Off: the paper's head, where they enter only through
+    /// cross-attention — which over one condition token adds the same vector to every action token, a linear
+    /// function of the condition. O^c and the image tokens stay cross-attended either way.
+    #[serde(default)]
+    pub adaln_conditions: bool,
 }
 
 fn yes() -> bool {
@@ -274,6 +280,7 @@ impl HeadConfig {
             state_dim: None,
             condition_on_z: true,
             image_tokens: false,
+            adaln_conditions: false,
         })
     }
 }

@@ -82,17 +82,13 @@ impl DitBlock {
             + Linear::num_params(h, 6 * h, true)
     }
 
-    /// The block's adaLN modulations for a batch of timestep embeddings t [s, h] (row i = step i), as [h]
-    /// vectors per step (τ is the same for every row of a chunk, so they apply to the whole batch): (shift1,
-    /// scale1 + 1, gate1, shift2, scale2 + 1, gate2).
+    /// The block's adaLN modulations per step, (shift1, scale1 + 1, gate1, shift2, scale2 + 1, gate2): for
+    /// timestep embeddings t [s, h] (row i = step i) [h] vectors that apply to the whole batch (τ is the same for
+    /// every row of a chunk); for t [s, b, h] (τ plus each row's global conditions) [b, 1, h] per row.
     fn step_modulations(&self, t: &Tensor) -> Vec<[Tensor; 6]> {
-        let m = self.ada_ln.forward(&t.silu()).chunk(6, -1);
-        (0..t.size()[0])
-            .map(|i| {
-                let r = |j: usize| m[j].get(i);
-                [r(0), r(1) + 1.0, r(2), r(3), r(4) + 1.0, r(5)]
-            })
-            .collect()
+        step_rows(&self.ada_ln.forward(&t.silu()).chunk(6, -1), t.size()[0], |m| {
+            [m(0), m(1) + 1.0, m(2), m(3), m(4) + 1.0, m(5)]
+        })
     }
 
     /// What cross-attention to fixed conditions gives at every step: with one condition token its output does
@@ -116,14 +112,13 @@ impl DitBlock {
         qkv: &(Tensor, Option<Tensor>),
         cross: &CrossCache,
     ) -> Tensor {
-        let (h, eps) = ([self.norm1.dim], self.norm1.eps);
-        let y = x.layer_norm(h, Some(&m[1]), Some(&m[0]), eps, true);
+        let y = norm_modulated(x, &self.norm1, &m[0], &m[1]);
         let x = x.addcmul(&m[2], &self.attn.forward_self_fused(&y, qkv));
         let x = match cross {
             CrossCache::Constant(c) => x + c,
             CrossCache::KeysValues(k, v) => &x + self.cross_attn.forward_cross_kv(&self.norm2.forward(&x), k, v, None),
         };
-        let y = x.layer_norm([self.norm3.dim], Some(&m[4]), Some(&m[3]), self.norm3.eps, true);
+        let y = norm_modulated(&x, &self.norm3, &m[3], &m[4]);
         x.addcmul(&m[5], &self.mlp.forward(&y))
     }
 
@@ -134,6 +129,36 @@ impl DitBlock {
         let x = x + g1.unsqueeze(1) * self.attn.forward_self(&modulate(&self.norm1.forward(x), sh1, sc1), None);
         let x = &x + self.cross_attn.forward_cross(&self.norm2.forward(&x), cond, None);
         &x + g2.unsqueeze(1) * self.mlp.forward(&modulate(&self.norm3.forward(&x), sh2, sc2))
+    }
+}
+
+/// Per-step rows of chunked modulations: each chunk is [s, h] (→ [h] a step) or [s, b, h] (→ [b, 1, h]).
+fn step_rows<const N: usize>(
+    chunks: &[Tensor],
+    steps: i64,
+    f: impl Fn(&dyn Fn(usize) -> Tensor) -> [Tensor; N],
+) -> Vec<[Tensor; N]> {
+    (0..steps)
+        .map(|i| {
+            f(&|j: usize| {
+                let r = chunks[j].get(i);
+                if r.dim() == 1 {
+                    r
+                } else {
+                    r.unsqueeze(1)
+                }
+            })
+        })
+        .collect()
+}
+
+/// An affine-free LayerNorm of x [b, n, h] modulated by (shift, scale + 1): [h] each rides in the LayerNorm's
+/// affine; [b, 1, h] (per-row modulations) is applied after it.
+fn norm_modulated(x: &Tensor, norm: &LayerNorm, shift: &Tensor, scale1: &Tensor) -> Tensor {
+    if scale1.dim() == 1 {
+        x.layer_norm([norm.dim], Some(scale1), Some(shift), norm.eps, true)
+    } else {
+        x.layer_norm([norm.dim], None::<&Tensor>, None::<&Tensor>, norm.eps, true) * scale1 + shift
     }
 }
 
@@ -156,9 +181,9 @@ pub struct SamplePlan {
     steps: usize,
     /// The compute dtype (the conditions').
     kind: Kind,
-    /// [step][block] modulations.
+    /// [step][block] modulations, each [h] (or [b, 1, h] with `adaln_conditions`: they depend on the row).
     mods: Vec<Vec<[Tensor; 6]>>,
-    /// [step]: the final layer's (shift, scale + 1), each [h].
+    /// [step]: the final layer's (shift, scale + 1), each [h] (or [b, 1, h]).
     final_mods: Vec<[Tensor; 2]>,
     /// [block]: the self-attention's q, k, v projections as one weight (and bias).
     qkv: Vec<(Tensor, Option<Tensor>)>,
@@ -287,9 +312,19 @@ impl DitHead {
         Tensor::cat(&parts, 1)
     }
 
+    /// With `adaln_conditions`, what the adaLN of every block sees beside τ: the sum of the embedded global
+    /// condition tokens (z and the state, the leading slots of cond [b, m, hidden]) -> [b, hidden].
+    fn global_conditions(&self, cond: &Tensor) -> Option<Tensor> {
+        let k = self.cfg.condition_on_z as i64 + self.cfg.state_dim.is_some() as i64;
+        (self.cfg.adaln_conditions && k > 0).then(|| cond.narrow(1, 0, k).sum_dim_intlist(1, false, cond.kind()))
+    }
+
     /// Velocity prediction. x_tau [b, horizon, action_dim], tau [b], cond [b, m, hidden] -> [b, horizon, action_dim]
     pub fn velocity(&self, x_tau: &Tensor, tau: &Tensor, cond: &Tensor) -> Tensor {
-        let t = self.t_embedder.forward(tau).to_kind(x_tau.kind());
+        let mut t = self.t_embedder.forward(tau).to_kind(x_tau.kind());
+        if let Some(y) = self.global_conditions(cond) {
+            t = t + y.to_kind(x_tau.kind());
+        }
         let (b, n, d) = x_tau.size3().expect("x_tau [b, horizon, action_dim]");
         let p = self.cfg.action_patch.max(1);
         // [b, horizon, d] -> [b, horizon / p, p·d]: p consecutive steps per token.
@@ -365,13 +400,17 @@ impl DitHead {
         let kind = cond.kind();
         let dt = 1.0 / steps as f64;
         let taus: Vec<f32> = (0..steps).map(|i| (i as f64 * dt) as f32).collect();
-        let t = self.t_embedder.forward(&Tensor::from_slice(&taus).to_device(cond.device())).to_kind(kind);
+        let mut t = self.t_embedder.forward(&Tensor::from_slice(&taus).to_device(cond.device())).to_kind(kind);
+        if let Some(y) = self.global_conditions(cond) {
+            // [steps, 1, h] + [1, b, h]: every row's modulations of every step.
+            t = t.unsqueeze(1) + y.unsqueeze(0);
+        }
         let per_block: Vec<Vec<[Tensor; 6]>> = self.blocks.iter().map(|b| b.step_modulations(&t)).collect();
         let mods = (0..steps)
             .map(|i| per_block.iter().map(|b| std::array::from_fn(|j| b[i][j].shallow_clone())).collect())
             .collect();
         let fm = self.final_ada_ln.forward(&t.silu()).chunk(2, -1);
-        let final_mods = (0..steps).map(|i| [fm[0].get(i as i64), fm[1].get(i as i64) + 1.0]).collect();
+        let final_mods = step_rows(&fm, steps as i64, |m| [m(0), m(1) + 1.0]);
         SamplePlan {
             steps,
             kind,
@@ -400,7 +439,7 @@ impl DitHead {
             h = block.forward_planned(&h, &plan.mods[i][k], &plan.qkv[k], &plan.cross[k]);
         }
         let [shift, scale] = &plan.final_mods[i];
-        let normed = h.layer_norm([self.final_norm.dim], Some(scale), Some(shift), self.final_norm.eps, true);
+        let normed = norm_modulated(&h, &self.final_norm, shift, scale);
         let v = self.final_linear.forward(&normed).reshape([b, n, d]);
         x + v.to_kind(Kind::Float) * (1.0 / plan.steps as f64)
     }

@@ -32,6 +32,7 @@ fn follows_conditions(action_patch: i64) {
         state_dim: None,
         condition_on_z: true,
         image_tokens: false,
+        adaln_conditions: false,
     };
     let vs = VarStore::new(Device::Cpu);
     let head = DitHead::new(vs.root(), &cfg, 4, 32, 0, 0);

@@ -29,6 +29,7 @@ fn rectified_flow_learns_a_gaussian_mixture() {
         state_dim: None,
         condition_on_z: true,
         image_tokens: false,
+        adaln_conditions: false,
     };
     let vs = VarStore::new(Device::Cpu);
     let head = DitHead::new(vs.root(), &cfg, 8, 32, 0, 0);

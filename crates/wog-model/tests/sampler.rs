@@ -2,15 +2,24 @@
 //! integrates exactly the velocity the training path learns (`DitHead::velocity`): with seeded noise and every
 //! parameter random (adaLN-Zero's zero init would make the velocity 0 and the test vacuous), its chunks equal a
 //! plain Euler loop over `velocity` to 1e-5 — with one condition token (inference: z) and with several
-//! (stage I's [z; O^c]), one action per DiT token and four.
+//! (stage I's [z; O^c]), one action per DiT token and four, and with the global conditions in the adaLN too
+//! (`adaln_conditions`: every row's modulations differ), from z or from a state token alone (the oracle).
 use wog_model::config::HeadConfig;
 use wog_model::head::DitHead;
 use wog_nn::{Device, Kind, Tensor, VarStore};
 
-fn head(action_patch: i64) -> (VarStore, DitHead) {
+fn head(action_patch: i64, adaln: bool, state: bool) -> (VarStore, DitHead) {
     // CogACT-S's head settings (16 steps, 10 Euler steps, noise scale 1), at test width.
-    let cfg =
-        HeadConfig { hidden_size: 64, depth: 3, num_heads: 4, action_patch, ..HeadConfig::cogact("S", 4).unwrap() };
+    let cfg = HeadConfig {
+        hidden_size: 64,
+        depth: 3,
+        num_heads: 4,
+        action_patch,
+        adaln_conditions: adaln,
+        state_dim: state.then_some(5),
+        condition_on_z: !state,
+        ..HeadConfig::cogact("S", 4).unwrap()
+    };
     let vs = VarStore::new(Device::Cpu);
     let head = DitHead::new(vs.root(), &cfg, 24, 32, 16, 0);
     wog_nn::no_grad(|| {
@@ -35,17 +44,22 @@ fn reference(head: &DitHead, cond: &Tensor, noise: &Tensor, steps: usize) -> Ten
 }
 
 fn check(action_patch: i64, oc_tokens: Option<i64>) {
+    check_with(action_patch, oc_tokens, false, false)
+}
+
+fn check_with(action_patch: i64, oc_tokens: Option<i64>, adaln: bool, state: bool) {
     wog_nn::manual_seed(7);
-    let (_vs, head) = head(action_patch);
+    let (_vs, head) = head(action_patch, adaln, state);
     let z = Tensor::randn([3, 24], (Kind::Float, Device::Cpu));
+    let s = Tensor::randn([3, 5], (Kind::Float, Device::Cpu));
     let oc = oc_tokens.map(|n| Tensor::randn([3, n, 32], (Kind::Float, Device::Cpu)));
-    let cond = head.embed_conditions(&z, None, None, oc.as_ref());
+    let cond = head.embed_conditions(&z, None, state.then_some(&s), oc.as_ref());
     let noise = Tensor::randn([3, 16, 4], (Kind::Float, Device::Cpu));
     let (ours, want) = wog_nn::no_grad(|| (head.sample_from(&cond, &noise, 10), reference(&head, &cond, &noise, 10)));
     let diff = f64::try_from((&ours - &want).abs().max()).unwrap();
     let moved = f64::try_from((&want - &noise).abs().max()).unwrap();
     eprintln!(
-        "action_patch {action_patch}, O^c {oc_tokens:?}: max |planned - reference| {diff:.2e}, chunk moved {moved:.2}"
+        "action_patch {action_patch}, O^c {oc_tokens:?}, adaLN conditions {adaln}, state {state}: max |planned - reference| {diff:.2e}, chunk moved {moved:.2}"
     );
     assert!(moved > 0.5, "the velocity is ~0 ({moved}): the comparison says nothing");
     assert!(diff <= 1e-5, "the planned sampler differs from the training path's velocity by {diff}");
@@ -61,4 +75,11 @@ fn planned_sampler_equals_the_velocity_loop_with_z_alone() {
 fn planned_sampler_equals_the_velocity_loop_with_z_and_oc() {
     check(1, Some(16));
     check(4, Some(16));
+}
+
+#[test]
+fn planned_sampler_equals_the_velocity_loop_with_the_conditions_in_the_adaln() {
+    check_with(4, None, true, false);
+    check_with(4, Some(16), true, false);
+    check_with(1, None, true, true);
 }
