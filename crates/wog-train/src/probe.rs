@@ -195,7 +195,7 @@ pub fn run(
         // is scored high by any input that knows the task, found or not.
         for t in targets {
             let y = env.narrow(1, t.from as i64, (t.to - t.from) as i64);
-            r2.push((format!("{}, per task", t.name), ridge_r2_within(&x, &y, &fit, &fr.instructions)?));
+            r2.push((format!("{}, per task", t.name), ridge_r2_within(&x, &y, &fit, &fr.instructions, &fr.episode)?));
         }
         rows.push(ProbeRow { input: name.into(), dim: x.size()[1] as usize, r2 });
     }
@@ -286,9 +286,15 @@ pub fn ridge_r2(x: &Tensor, y: &Tensor, fit: &[bool]) -> Result<f64> {
     score(&xf, &yf, &xt, &yt, best.1)
 }
 
+/// Episodes a task needs on each side of the split for its within-task R²: a target that is constant within an
+/// episode (the goal) takes only as many values as there are episodes, and a ridge fitted on a few of them scores
+/// nothing but noise (4 held-out demos a task, 2 + 2: even the constant input scored −81).
+pub const MIN_EPISODES_PER_SIDE: usize = 8;
+
 /// [`ridge_r2`] within each group of rows (a task: one instruction), averaged over the groups whose target varies
-/// and that have rows on both sides of the split; NaN when none has.
-pub fn ridge_r2_within(x: &Tensor, y: &Tensor, fit: &[bool], groups: &[String]) -> Result<f64> {
+/// and that have at least [`MIN_EPISODES_PER_SIDE`] episodes (`episodes[i]`: row i's) on both sides of the split;
+/// NaN when none has.
+pub fn ridge_r2_within(x: &Tensor, y: &Tensor, fit: &[bool], groups: &[String], episodes: &[usize]) -> Result<f64> {
     let mut names: Vec<&String> = groups.iter().collect();
     names.sort();
     names.dedup();
@@ -296,8 +302,14 @@ pub fn ridge_r2_within(x: &Tensor, y: &Tensor, fit: &[bool], groups: &[String]) 
     for g in names {
         let rows: Vec<i64> = (0..groups.len()).filter(|&i| &groups[i] == g).map(|i| i as i64).collect();
         let f: Vec<bool> = rows.iter().map(|&i| fit[i as usize]).collect();
-        let fitted = f.iter().filter(|&&b| b).count();
-        if fitted < 4 || fitted == f.len() {
+        let side = |want: bool| {
+            let mut e: Vec<usize> =
+                rows.iter().filter(|&&i| fit[i as usize] == want).map(|&i| episodes[i as usize]).collect();
+            e.sort_unstable();
+            e.dedup();
+            e.len()
+        };
+        if side(true) < MIN_EPISODES_PER_SIDE || side(false) < MIN_EPISODES_PER_SIDE {
             continue;
         }
         let idx = Tensor::from_slice(&rows);
@@ -380,9 +392,15 @@ pub fn markdown(r: &ProbeReport) -> String {
     for row in &r.rows {
         s.push_str(&format!("| {} | {} |", row.input, row.dim));
         for (_, v) in &row.r2 {
-            s.push_str(&format!(" {v:.3} |"));
+            s.push_str(&if v.is_nan() { " – |".to_string() } else { format!(" {v:.3} |") });
         }
         s.push('\n');
+    }
+    if r.rows.iter().any(|row| row.r2.iter().any(|(_, v)| v.is_nan())) {
+        s.push_str(&format!(
+            "
+–: no task has {MIN_EPISODES_PER_SIDE} episodes on each side of the split (per task), or the target is constant\n"
+        ));
     }
     if let Some(a) = &r.actions {
         s.push_str(&format!(
@@ -426,12 +444,16 @@ mod tests {
         let y = task.to_kind(Kind::Double).unsqueeze(1) * 10.0 + &signal;
         let knows_task = Tensor::one_hot(&task, 4).to_kind(Kind::Double);
         let fit: Vec<bool> = (0..n).map(|i| (i / 4) % 2 == 0).collect();
+        let episodes: Vec<usize> = (0..n as usize).collect();
         assert!(ridge_r2(&knows_task, &y, &fit).unwrap() > 0.95, "over all rows the task alone explains it");
         assert!(
-            ridge_r2_within(&knows_task, &y, &fit, &groups).unwrap().abs() < 0.1,
+            ridge_r2_within(&knows_task, &y, &fit, &groups, &episodes).unwrap().abs() < 0.1,
             "within a task it explains nothing"
         );
         let both = Tensor::cat(&[knows_task, signal], 1);
-        assert!(ridge_r2_within(&both, &y, &fit, &groups).unwrap() > 0.95, "the within-task part is found");
+        assert!(ridge_r2_within(&both, &y, &fit, &groups, &episodes).unwrap() > 0.95, "the within-task part is found");
+        // Too few episodes a task on a side: no score rather than a noisy one.
+        let few: Vec<usize> = (0..n as usize).map(|i| i % 28).collect();
+        assert!(ridge_r2_within(&both, &y, &fit, &groups, &few).unwrap().is_nan());
     }
 }
