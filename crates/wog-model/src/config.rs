@@ -121,6 +121,11 @@ pub struct EncoderSpec {
     /// Take features from the second-to-last block (OpenVLA) instead of the last.
     #[serde(default)]
     pub second_to_last: bool,
+    /// Take features from this block (0-based, before the final norm) instead of the last: a ViT's middle blocks
+    /// keep more of where small things are than its last, and the tower costs only the blocks it runs. Not with
+    /// `second_to_last`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub block: Option<i64>,
     /// Input resolution this encoder sees (frames are resized to it).
     #[serde(default)]
     pub image_size: Option<i64>,

@@ -224,6 +224,7 @@ impl Policy {
                 a.arch == b.arch
                     && a.weights == b.weights
                     && a.second_to_last == b.second_to_last
+                    && a.block == b.block
                     && b.image_size.unwrap_or(self.cfg.vlm.image_size) == self.cfg.vlm.image_size
                     && a.image_size.unwrap_or(self.cfg.vlm.image_size) == self.cfg.vlm.image_size
             }
@@ -231,7 +232,7 @@ impl Policy {
         };
         if !same {
             return Err(PolicyError::Config(
-                "cached current-frame features need one VLM tower equal to the one future encoder (arch, weights, second_to_last, image_size)".into(),
+                "cached current-frame features need one VLM tower equal to the one future encoder (arch, weights, second_to_last, block, image_size)".into(),
             ));
         }
         if v[0].weights.is_none() {

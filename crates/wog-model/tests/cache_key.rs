@@ -5,7 +5,7 @@ use common::tiny;
 use wog_nn::Device;
 
 #[test]
-fn a_feature_cache_is_keyed_by_the_resolution_and_block_as_well_as_the_weights() {
+fn a_feature_cache_is_keyed_by_the_resolution_and_feature_layer_as_well_as_the_weights() {
     let key = |cfg: &wog_model::config::PolicyConfig| {
         wog_model::encoders::FrozenEncoders::for_policy(cfg, Device::Cpu, 0).unwrap().cache_key().unwrap()
     };
@@ -22,4 +22,19 @@ fn a_feature_cache_is_keyed_by_the_resolution_and_block_as_well_as_the_weights()
     let mut other = tiny();
     other.future.encoders[0].second_to_last = !cfg.future.encoders[0].second_to_last;
     assert_ne!(key(&cfg).1, key(&other).1);
+    // A middle block's features: another cache again.
+    let mut other = tiny();
+    other.future.encoders[0].block = Some(0);
+    assert_ne!(key(&cfg).1, key(&other).1);
+}
+
+#[test]
+fn an_encoder_takes_one_feature_layer() {
+    let mut cfg = tiny();
+    cfg.future.encoders[0].second_to_last = true;
+    cfg.future.encoders[0].block = Some(0);
+    let Err(e) = wog_model::encoders::FrozenEncoders::for_policy(&cfg, Device::Cpu, 0) else {
+        panic!("both layers were taken")
+    };
+    assert!(e.to_string().contains("second_to_last and block"), "{e}");
 }

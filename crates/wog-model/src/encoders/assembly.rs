@@ -174,6 +174,7 @@ pub fn openvla_vlm_config(path: &std::path::Path) -> Result<VlmConfig> {
             arch: "prismatic-hf".into(),
             weights: Some(path.to_path_buf()),
             second_to_last: true,
+            block: None,
             image_size: None,
         }],
         projector: if fused { ProjectorKind::FusedGeluMlp } else { ProjectorKind::GeluMlp },

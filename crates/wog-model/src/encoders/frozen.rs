@@ -55,7 +55,10 @@ impl FrozenEncoders {
             };
             load_encoder_weights(&vs, &format!("encoders.{}.", spec.name), spec)?;
             let image_size = spec.image_size.unwrap_or(default_size);
-            let features = format!("{} {image_size}px second_to_last={}", spec.arch, spec.second_to_last);
+            let mut features = format!("{} {image_size}px second_to_last={}", spec.arch, spec.second_to_last);
+            if let Some(b) = spec.block {
+                features += &format!(" block={b}");
+            }
             encs.push(Frozen { name: spec.name.clone(), enc, image_size, features });
         }
         let mut vs = vs;

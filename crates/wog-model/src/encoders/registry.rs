@@ -121,17 +121,22 @@ impl Arch {
     }
 }
 
-fn feature_layer(spec: &EncoderSpec) -> FeatureLayer {
-    if spec.second_to_last {
-        FeatureLayer::Penultimate
-    } else {
-        FeatureLayer::Last
+fn feature_layer(spec: &EncoderSpec) -> Result<FeatureLayer> {
+    match (spec.second_to_last, spec.block) {
+        (true, Some(_)) => Err(PolicyError::Config(format!(
+            "encoder {}: second_to_last and block both pick the feature layer; set one",
+            spec.name
+        ))),
+        (_, Some(b)) if b < 0 => Err(PolicyError::Config(format!("encoder {}: block {b} < 0", spec.name))),
+        (_, Some(b)) => Ok(FeatureLayer::Block(b as usize)),
+        (true, None) => Ok(FeatureLayer::Penultimate),
+        (false, None) => Ok(FeatureLayer::Last),
     }
 }
 
 /// Builds one encoder under `vs` (random weights; see [`load_encoder_weights`]).
 pub fn build_encoder(vs: Path, spec: &EncoderSpec) -> Result<Box<dyn VisionEncoder>> {
-    Arch::resolve(spec)?.build(vs, feature_layer(spec))
+    Arch::resolve(spec)?.build(vs, feature_layer(spec)?)
 }
 
 /// Analytic parameter count of an encoder architecture (no allocation).
@@ -167,7 +172,14 @@ mod tests {
     use super::*;
 
     fn spec(arch: &str) -> EncoderSpec {
-        EncoderSpec { name: "e".into(), arch: arch.into(), weights: None, second_to_last: false, image_size: None }
+        EncoderSpec {
+            name: "e".into(),
+            arch: arch.into(),
+            weights: None,
+            second_to_last: false,
+            block: None,
+            image_size: None,
+        }
     }
 
     #[test]
