@@ -38,6 +38,57 @@ pub struct Source {
     /// Also serve the current frame's cached features (`Batch::image_features`) instead of decoding it:
     /// for a VLM whose frozen vision tower is the cached encoder. Needs `cache`.
     pub cache_current: bool,
+    /// [episodes] sampling weight of each episode's frames relative to the others' (None: every frame alike).
+    pub episode_weights: Option<Arc<Vec<f64>>>,
+}
+
+impl Source {
+    /// The frames this source draws from, with the running sum of their weights when episodes are weighted:
+    /// what `Shared::batch` searches.
+    fn draw_table(&self) -> Result<Option<Vec<f64>>> {
+        let Some(w) = &self.episode_weights else { return Ok(None) };
+        let ds = &self.dataset;
+        if w.len() != ds.num_episodes() {
+            return Err(input_err(format!(
+                "{}: {} episode weights for {} episodes",
+                self.name,
+                w.len(),
+                ds.num_episodes()
+            )));
+        }
+        let weight = |g: usize| w[ds.episodes().partition_point(|e| e.to <= g)];
+        let weights: Vec<f64> = match &self.frames {
+            Some(f) => f.iter().map(|&g| weight(g)).collect(),
+            None => (0..ds.num_frames()).map(weight).collect(),
+        };
+        let cum = crate::mixture::cumulative(&weights);
+        if !(cum.last().copied().unwrap_or(0.0) > 0.0) {
+            return Err(input_err(format!("{}: the task weights give every frame weight 0", self.name)));
+        }
+        Ok(Some(cum))
+    }
+}
+
+/// [episodes] each episode's weight: its first task's entry in `task_weights`, 1 for tasks not named. A name
+/// that is no task of the dataset, or a weight that is negative or not finite, is an error.
+fn episode_weights(ds: &LeRobotDataset, name: &str, task_weights: &BTreeMap<String, f64>) -> Result<Vec<f64>> {
+    for (task, w) in task_weights {
+        if !(*w >= 0.0) || !w.is_finite() {
+            return Err(input_err(format!("{name}: task weight {w} of '{task}' must be >= 0")));
+        }
+        if !ds.episodes().iter().any(|e| e.tasks.first() == Some(task)) {
+            let known: std::collections::BTreeSet<&str> =
+                ds.episodes().iter().filter_map(|e| e.tasks.first().map(String::as_str)).collect();
+            return Err(input_err(format!(
+                "{name}: task_weights names '{task}', which no episode has; its tasks: {known:?}"
+            )));
+        }
+    }
+    Ok(ds
+        .episodes()
+        .iter()
+        .map(|e| e.tasks.first().and_then(|t| task_weights.get(t)).copied().unwrap_or(1.0))
+        .collect())
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -106,6 +157,8 @@ pub struct Batch {
 
 struct Shared {
     sources: Vec<Source>,
+    /// [sources] running weight sums over each weighted source's frames (`Source::draw_table`).
+    draw_tables: Vec<Option<Vec<f64>>>,
     probs: Vec<f64>,
     cumulative: Vec<f64>,
     cfg: LoaderConfig,
@@ -129,10 +182,14 @@ impl Shared {
             let si = self.pick(&mut rng);
             let src = &self.sources[si];
             let ds = &src.dataset;
-            let g = match &src.frames {
-                Some(f) => f[rng.gen_range(0..f.len())],
-                None => rng.gen_range(0..ds.num_frames()),
+            let i = match &self.draw_tables[si] {
+                Some(cum) => {
+                    let u = rng.gen::<f64>() * cum[cum.len() - 1];
+                    cum.partition_point(|c| *c <= u).min(cum.len() - 1)
+                }
+                None => rng.gen_range(0..src.frames.as_ref().map_or(ds.num_frames(), |f| f.len())),
             };
+            let g = src.frames.as_ref().map_or(i, |f| f[i]);
             let ep = ds.episodes().partition_point(|e| e.to <= g);
             let t = g - ds.episode(ep).from;
             let mut spec = src.spec.clone();
@@ -276,7 +333,8 @@ impl Loader {
             .find(|s| s.has_actions)
             .and_then(|s| s.dataset.column(&s.spec.action_key).map(|c| s.transform.out_dim(c.dim)))
             .or_else(|| sources.iter().find_map(|s| s.spec.action_dim));
-        let shared = Arc::new(Shared { sources, probs, cumulative, cfg, action_dim });
+        let draw_tables = sources.iter().map(Source::draw_table).collect::<Result<Vec<_>>>()?;
+        let shared = Arc::new(Shared { sources, draw_tables, probs, cumulative, cfg, action_dim });
         Ok(Self {
             shared,
             position: 0,
@@ -307,6 +365,11 @@ impl Loader {
                 exact.push(&spec.action_key);
             }
             ds.recompute_stats(&exact)?;
+            let episode_weights = if d.task_weights.is_empty() {
+                None
+            } else {
+                Some(Arc::new(episode_weights(&ds, &d.name, &d.task_weights)?))
+            };
             let ds = Arc::new(ds);
             let stats = if d.has_actions {
                 let (st, origin) = match &d.stats {
@@ -333,6 +396,7 @@ impl Loader {
                 cache: None,
                 frames: None,
                 cache_current: false,
+                episode_weights,
             });
         }
         let probs = match mix.config.mode {

@@ -1,6 +1,7 @@
 //! Weighted mixtures of datasets (TOML), sampling by weight or proportionally to sample count, and the
 //! declared action-space transforms (UMI, human data) that map a dataset's own actions to the training space.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use rand::Rng;
@@ -117,6 +118,11 @@ pub struct DatasetEntry {
     pub image_key: Option<String>,
     #[serde(default)]
     pub action_key: Option<String>,
+    /// Sampling weight of each task's episodes within this dataset, keyed by the task string of
+    /// `meta/tasks` (an episode takes its first task's weight; tasks not named weigh 1): a dataset whose
+    /// tasks differ in difficulty gives the hard ones more of each batch under one normalisation.
+    #[serde(default)]
+    pub task_weights: BTreeMap<String, f64>,
 }
 
 /// How the per-dataset probabilities are formed.

@@ -37,6 +37,10 @@ pub struct LerobotConfig {
     /// per-query condition cosine every `run.eval_every` steps); 0 trains on every episode.
     #[serde(default)]
     pub held_out_every: usize,
+    /// With `dataset`: each task's sampling weight within it, keyed by its task string (tasks not named
+    /// weigh 1). A mixture gives them per entry (`[[datasets]] task_weights`).
+    #[serde(default)]
+    pub task_weights: std::collections::BTreeMap<String, f64>,
 }
 
 pub struct LerobotSource {
@@ -51,21 +55,27 @@ impl LerobotSource {
     /// `cache_key`: (encoder name, weights fingerprint) of the model's single frozen encoder.
     pub fn open(cfg: &LerobotConfig, seed: u64, batch_size: usize, cache_key: Option<(&str, &str)>) -> Result<Self> {
         let mix = match (&cfg.dataset, &cfg.mixture) {
-            (Some(d), None) => Mixture::new(
-                MixtureConfig {
-                    name: d.display().to_string(),
-                    description: String::new(),
-                    mode: Default::default(),
-                    sample: None,
-                    datasets: vec![toml::from_str(&format!(
-                        "name = {:?}\npath = {:?}",
-                        dataset_name(d),
-                        d.display().to_string()
-                    ))
-                    .map_err(|e| TrainError::Config(e.to_string()))?],
-                },
-                None,
-            )?,
+            (Some(d), None) => {
+                let mut entry: wog_data::DatasetEntry =
+                    toml::from_str(&format!("name = {:?}\npath = {:?}", dataset_name(d), d.display().to_string()))
+                        .map_err(|e| TrainError::Config(e.to_string()))?;
+                entry.task_weights = cfg.task_weights.clone();
+                Mixture::new(
+                    MixtureConfig {
+                        name: d.display().to_string(),
+                        description: String::new(),
+                        mode: Default::default(),
+                        sample: None,
+                        datasets: vec![entry],
+                    },
+                    None,
+                )?
+            }
+            (None, Some(_)) if !cfg.task_weights.is_empty() => {
+                return Err(TrainError::Config(
+                    "data.task_weights is for data.dataset; a mixture gives them per [[datasets]] entry".into(),
+                ))
+            }
             (None, Some(m)) => Mixture::load(m)?,
             _ => return Err(TrainError::Config("data: give exactly one of data.dataset or data.mixture".into())),
         };

@@ -170,6 +170,7 @@ fn main() -> wog_data::Result<()> {
             cache,
             frames: None,
             cache_current: false,
+            episode_weights: None,
         };
         let cfg = LoaderConfig { batch_size: bs, workers, prefetch: 4, seed: 0, ..Default::default() };
         let mut l = Loader::new(vec![src], vec![1.0], cfg)?;

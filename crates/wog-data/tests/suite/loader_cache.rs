@@ -19,6 +19,7 @@ fn source(ds: Arc<LeRobotDataset>, cache: Option<Arc<FeatureCache>>) -> Source {
         cache,
         frames: None,
         cache_current: false,
+        episode_weights: None,
     }
 }
 
@@ -158,4 +159,55 @@ fn episode_split_is_disjoint_and_the_loader_keeps_to_it() {
             assert!(ep == 1 || ep == 3, "drew episode {ep} outside the held-out split");
         }
     }
+}
+
+/// Episodes of task a (0, 2) and task b (1, 3), equal lengths: weighting a 3:1 gives it ~3/4 of the draws,
+/// weight 0 removes b, the held-out split keeps the weights, and a task the dataset lacks is an error.
+#[test]
+fn task_weights_set_each_tasks_share_of_the_draws() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write(&root, &[12, 12, 12, 12], wog_data::lerobot::ImageStorage::Png);
+    let spec = SampleSpec { decode_future: false, ..SampleSpec::default() };
+    let share_of_a = |weights: &str, every: Option<usize>| -> wog_data::Result<f64> {
+        let mix: wog_data::MixtureConfig = toml::from_str(&format!(
+            "[[datasets]]\nname = \"d\"\npath = \"{}\"\ntask_weights = {{ {weights} }}\n",
+            root.display()
+        ))
+        .unwrap();
+        let mix = wog_data::Mixture::new(mix, None).unwrap();
+        let cfg = LoaderConfig { batch_size: 50, workers: 1, seed: 5, ..Default::default() };
+        let mut l = Loader::from_mixture(&mix, std::path::Path::new("/"), &spec, cfg.clone())?;
+        if let Some(every) = every {
+            let s = &l.sources()[0];
+            let frames = wog_data::episode_split(&s.dataset, every, false);
+            l = Loader::new(vec![Source { frames: Some(Arc::new(frames)), ..s.clone() }], vec![1.0], cfg)?;
+        }
+        let mut a = 0usize;
+        let mut n = 0usize;
+        for _ in 0..40 {
+            let b = l.next_batch()?;
+            for ((ep, _), ins) in b.positions.iter().zip(&b.instructions) {
+                assert_eq!(ins, if ep % 2 == 0 { "task a" } else { "task b" });
+                if every == Some(4) {
+                    assert_ne!(ep % 4, 3, "episode 3 is held out");
+                }
+                a += (ep % 2 == 0) as usize;
+                n += 1;
+            }
+        }
+        Ok(a as f64 / n as f64)
+    };
+    let even = share_of_a("", None).unwrap();
+    assert!((even - 0.5).abs() < 0.05, "unweighted share {even}");
+    let three = share_of_a("\"task a\" = 3.0", None).unwrap();
+    assert!((three - 0.75).abs() < 0.04, "3:1 share {three}");
+    assert_eq!(share_of_a("\"task b\" = 0.0", None).unwrap(), 1.0);
+    // Training episodes 0, 1, 2 (episode 3 held out): a has 2 of them at weight 1, b one at weight 2 → 1/2.
+    let split = share_of_a("\"task b\" = 2.0", Some(4)).unwrap();
+    assert!((split - 0.5).abs() < 0.05, "split share {split}");
+    let e = share_of_a("\"task c\" = 2.0", None).unwrap_err().to_string();
+    assert!(e.contains("task c") && e.contains("task a"), "{e}");
+    assert!(share_of_a("\"task a\" = -1.0", None).is_err());
+    assert!(share_of_a("\"task a\" = 0.0, \"task b\" = 0.0", None).is_err());
 }
