@@ -63,18 +63,28 @@ print(f"12k, seed 1: {fmt(stats.suite_interval([s1]))}; " + " ".join(f"{t.remove
 print(f"12k, seeds 0-1 (200 episodes): {fmt(stats.suite_interval([ten['12k'], s1]))}")
 print(f"expert on the same layouts: {fmt(stats.suite_interval([load(TEN / 'expert.json')]))}")
 
+GOAL = [0, 1, 2]
+REST = [i for i in range(len(T)) if i not in GOAL]
+
+
+def against(name, x, refs):
+    """One seed-0 run on the 100 layouts: its rate per task, then paired with each run it changes one thing of."""
+    print()
+    print(f"{name}, seed 0: {fmt(stats.suite_interval([x]))}; "
+          + " ".join(f"{t.removesuffix('-v3')} {100 * x[i].mean():.0f}" for i, t in enumerate(T)))
+    for ref in refs:
+        print(f"{name} - {ref}, seed 0, paired: {fmtd(stats.paired_difference([x], [ten[ref]]))}")
+        for part, idx in (("goal tasks", GOAL), ("the other seven", REST)):
+            print(f"  {part}: {x[idx].sum():.0f} vs {ten[ref][idx].sum():.0f} of {x[idx].size}")
+
+
 # Ninth session: the same recipe with the DiT cross-attending the LM's image positions beside z
 # (`model_patch.head.image_tokens = true`), training seed 0, on the same 100 layouts as the 12k seed-0 run.
-img = TEN / "12k-image-seed0.json"
-if img.exists():
-    x = load(img)
-    print()
-    print(f"12k + image tokens, seed 0: {fmt(stats.suite_interval([x]))}; "
-          + " ".join(f"{t.removesuffix('-v3')} {100 * x[i].mean():.0f}" for i, t in enumerate(T)))
-    print(f"12k + image tokens - 12k, seed 0, paired: {fmtd(stats.paired_difference([x], [ten['12k']]))}")
-    goal = [0, 1, 2]
-    for name, idx in (("goal tasks", goal), ("the other seven", [i for i in range(len(T)) if i not in goal])):
-        a = sum(x[i].sum() for i in idx)
-        b = sum(ten["12k"][i].sum() for i in idx)
-        n = sum(len(x[i]) for i in idx)
-        print(f"  {name}: {a:.0f} vs {b:.0f} of {n}")
+if (TEN / "12k-image-seed0.json").exists():
+    against("12k + image tokens", load(TEN / "12k-image-seed0.json"), ["12k"])
+
+# Eleventh session: the 6000-step recipe, seed 0, with the goal tasks' episodes drawn 3x as often as the others'
+# (`data.task_weights`: the goal tasks 9/16 of each batch instead of 3/10), on the same 100 layouts as the 6000- and
+# 12,000-step seed-0 runs above.
+if (TEN / "6k-tw3-seed0.json").exists():
+    against("6k + goal tasks weighted 3", load(TEN / "6k-tw3-seed0.json"), ["6k", "12k"])
