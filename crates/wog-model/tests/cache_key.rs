@@ -26,10 +26,8 @@ fn a_feature_cache_is_keyed_by_the_resolution_and_feature_layer_as_well_as_the_w
     let mut other = tiny();
     other.future.encoders[0].block = Some(0);
     assert_ne!(key(&cfg).1, key(&other).1);
-}
-
-#[test]
-fn an_encoder_takes_one_feature_layer() {
+    // An encoder takes one feature layer. In this test, not one of its own: the key fingerprints weights drawn
+    // from libtorch's global RNG, which a second test of this binary running beside it would draw from too.
     let mut cfg = tiny();
     cfg.future.encoders[0].second_to_last = true;
     cfg.future.encoders[0].block = Some(0);
