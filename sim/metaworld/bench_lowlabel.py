@@ -170,7 +170,7 @@ def main() -> None:
 
     eval_args = argparse.Namespace(tasks=args.tasks, eval_episodes=args.eval_episodes, shifts=args.shifts,
                                    videos=args.eval_videos, threads=th, sample_noise=None,
-                                   view=bs.data_view(data["labelled"]))
+                                   view=bs.data_view(data["labelled"]), size=bs.data_size(data["labelled"]))
     evals: dict[str, tuple[list[str], callable]] = {}
     for seed in seeds:
         for v in variants:

@@ -165,6 +165,8 @@ def main(argv=None) -> int:
                     help="diagnostic: send this prompt for every task instead of its own (does the policy follow it?)")
     ap.add_argument("--view", default=simlib.DEFAULT_VIEW, choices=sorted(simlib.VIEWS),
                     help="the part of the camera frame the policy sees: the view its demonstrations were recorded with")
+    ap.add_argument("--size", type=int, default=simlib.IMAGE_SIZE,
+                    help="image side in px: the size its demonstrations were recorded at (default %(default)s)")
     ap.add_argument("--shifts", default="none", help="comma list of conditions: none, lighting, table, camera, a+b, or 'all'")
     ap.add_argument("--lighting", action="store_true", help="add the lighting shift to every condition")
     ap.add_argument("--table-color", action="store_true", help="add the table/background colour shift to every condition")
@@ -209,6 +211,7 @@ def main(argv=None) -> int:
         "server_metadata": {str(k): (v if isinstance(v, (str, int, float, bool, list, dict, type(None))) else str(v)) for k, v in metadata.items()},
         "seed": args.seed,
         "view": args.view,
+        "image_size": args.size,
         "episodes_per_task": args.episodes,
         "expert": args.expert,
         "execute": 1 if args.expert else args.execute,
@@ -220,7 +223,7 @@ def main(argv=None) -> int:
         cres = {"tasks": {}}
         for task, instruction in tasks:
             instruction = args.instruction if args.instruction is not None else instruction
-            env = simlib.EpisodeEnv(task, shift=shift, view_name=args.view)
+            env = simlib.EpisodeEnv(task, size=args.size, shift=shift, view_name=args.view)
             if args.max_steps is not None:
                 env.max_steps = min(env.max_steps, args.max_steps)
             results["max_steps"] = env.max_steps

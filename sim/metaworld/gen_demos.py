@@ -17,7 +17,7 @@ layouts are drawn from further seeds --seed + 1000, + 2000, ... (never the eval 
 which (seed, layout) every episode came from is recorded in expert_success.json.
 
 Dataset features (fps 80, Meta-World's control rate):
-  observation.image               video 128x128x3, corner4 camera rotated 180 deg (--view: its window), no shadows
+  observation.image               video 128x128x3 (--size), corner4 camera rotated 180 deg (--view: its window), no shadows
   observation.state               float32 [4]  hand xyz + gripper opening (obs[:4]) -- the policy input
   observation.environment_state   float32 [39] full Meta-World observation (privileged; analysis only)
   action                          float32 [4]  xyz delta + gripper effort, clipped to [-1, 1]
@@ -70,11 +70,12 @@ FEATURES = {
 }
 
 
-def features(action_free: bool) -> dict:
-    """The dataset's features: all of FEATURES, or for action-free videos the image and the privileged state only."""
-    if not action_free:
-        return FEATURES
-    return {k: v for k, v in FEATURES.items() if k not in ("action", "observation.state")}
+def features(action_free: bool, size: int = simlib.IMAGE_SIZE) -> dict:
+    """The dataset's features: all of FEATURES, or for action-free videos the image and the privileged state only;
+    the image `size` px square."""
+    out = {k: dict(v) for k, v in FEATURES.items() if not action_free or k not in ("action", "observation.state")}
+    out["observation.image"]["shape"] = [size, size, 3]
+    return out
 
 
 def run_expert_episode(env: simlib.EpisodeEnv, policy, layout, record: bool = True, hold: int = 0) -> dict:
@@ -128,10 +129,10 @@ def generate_task(job) -> tuple[dict, list[dict]]:
 
     Picklable in and out, so that --workers can run tasks in separate processes.
     """
-    task, instruction, episodes, train_seed, eval_seed, max_attempts, hold, progress, shift, view_name = job
+    task, instruction, episodes, train_seed, eval_seed, max_attempts, hold, progress, shift, view_name, size = job
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
     t0 = time.perf_counter()
-    env = simlib.EpisodeEnv(task, shift=simlib.VisualShift.parse(shift), view_name=view_name)
+    env = simlib.EpisodeEnv(task, size=size, shift=simlib.VisualShift.parse(shift), view_name=view_name)
     policy = simlib.expert_policy(task)
     kept, tried, frames, render_s = [], 0, 0, 0.0
     sources, failures = [], []
@@ -195,20 +196,22 @@ def main(argv=None) -> int:
                     help="write action-free videos: no action or observation.state feature (has_actions = false)")
     ap.add_argument("--view", default=simlib.DEFAULT_VIEW, choices=sorted(simlib.VIEWS),
                     help="the part of the camera frame recorded (simlib.VIEWS); eval.py must use the same")
+    ap.add_argument("--size", type=int, default=simlib.IMAGE_SIZE,
+                    help="image side in px (default %(default)s); eval.py must use the same")
     ap.add_argument("--shift", default="none", help="visual shift of the recording: none, lighting, table, camera, a+b")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     if args.seed == args.eval_seed:
         print(f"error: --seed {args.seed} equals the evaluation seed; demos must come from other layouts", file=sys.stderr)
         return 2
-    if args.episodes < 1:
-        print("error: --episodes must be >= 1", file=sys.stderr)
+    if args.episodes < 1 or args.size < 16:
+        print("error: --episodes must be >= 1 and --size >= 16", file=sys.stderr)
         return 2
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
     try:
         tasks = simlib.resolve_tasks(args.tasks)
         shift = simlib.VisualShift.parse(args.shift).name
-        writer = LeRobotV3Writer(args.out, fps=simlib.FPS, features=features(args.action_free), robot_type="sawyer",
+        writer = LeRobotV3Writer(args.out, fps=simlib.FPS, features=features(args.action_free, args.size), robot_type="sawyer",
                                  crf=args.crf, gop=args.gop)
     except (simlib.SimError, DatasetWriteError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -227,16 +230,16 @@ def main(argv=None) -> int:
         "episodes_per_task": args.episodes,
         "camera": simlib.CAMERA,
         "view": args.view,
-        "image_size": simlib.IMAGE_SIZE,
+        "image_size": args.size,
         "fps": simlib.FPS,
         "action_free": args.action_free,
         "shift": shift,
         "tasks": {},
     }
-    writer_features = features(args.action_free)
+    writer_features = features(args.action_free, args.size)
     t_all = time.perf_counter()
     jobs = [
-        (task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, args.hold, not args.no_progress, shift, args.view)
+        (task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, args.hold, not args.no_progress, shift, args.view, args.size)
         for task, instr in tasks
     ]
     if args.workers > 1:

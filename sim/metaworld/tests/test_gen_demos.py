@@ -238,3 +238,21 @@ def test_action_free_videos_have_no_action_or_state_and_record_their_shift(tmp_p
             return next(c.decode(video=0)).to_ndarray(format="rgb24").astype(np.float32)
 
     assert np.abs(first_frame(plain) - first_frame(shifted)).mean() > 5.0
+
+
+def test_size_records_frames_of_that_side_and_bench_sim_evaluates_at_it(tmp_path):
+    """--size: the video, info.json and the report say the side; bench_sim reads it back for eval.py."""
+    import bench_sim
+
+    out = tmp_path / "reach64"
+    assert gen_demos.main(["--tasks", "reach-v3", "--episodes", "1", "--max-attempts", "3", "--size", "64",
+                           "--out", str(out), "--no-progress"]) == 0
+    info = json.loads((out / "meta/info.json").read_text())
+    assert info["features"]["observation.image"]["shape"] == [64, 64, 3]
+    with av.open(str(out / "videos/observation.image/chunk-000/file-000.mp4")) as c:
+        assert next(c.decode(video=0)).to_ndarray(format="rgb24").shape == (64, 64, 3)
+    assert bench_sim.data_size(out) == 64
+    # The module's default stays 128 px, and recordings from before the option read as 128.
+    assert gen_demos.FEATURES["observation.image"]["shape"] == [128, 128, 3]
+    (out / "expert_success.json").write_text(json.dumps({"view": "full"}))
+    assert bench_sim.data_size(out) == 128
