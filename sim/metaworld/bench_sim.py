@@ -113,7 +113,9 @@ def evaluate(wog: str, ckpt: Path | None, out: Path, args) -> dict:
     else:
         port = free_port()
         slog = open(out.parent / f"{out.name}.serve.log", "w")
-        serve_args = ["--threads", str(args.threads)] if getattr(args, "threads", 0) else []
+        # --resize: a policy whose tower takes another size than the data's (model_patch.vlm.image_size) was trained
+        # on frames resized to it; the server resizes the rendered frames the same way (a no-op at equal sizes).
+        serve_args = ["--resize"] + (["--threads", str(args.threads)] if getattr(args, "threads", 0) else [])
         if getattr(args, "sample_noise", None) is not None:
             serve_args += ["--sample-noise", str(args.sample_noise)]
         server = subprocess.Popen([wog, "serve", "--checkpoint", str(ckpt), "--port", str(port), *serve_args], cwd=ROOT,
