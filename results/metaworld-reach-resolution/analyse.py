@@ -1,0 +1,37 @@
+"""Reach alone at three image resolutions (issue 12, twelfth session), paired on the same 40 held-out layouts
+(MT1 seed 1, layouts 0-39): `.venvs/sim/bin/python results/metaworld-reach-resolution/analyse.py`.
+Each row: successes with a Wilson 95 % interval, and the paired difference to the 128 px run (bootstrap over layouts)."""
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "sim/metaworld"))
+import simlib  # noqa: E402
+import stats  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+ROWS = [
+    ("128 px frames, tower at 128 px (9x9 patches)", "r128.json"),
+    ("128 px frames upsampled, tower at 224 px (16x16)", "r224-up.json"),
+    ("224 px frames, tower at 224 px (16x16)", "r224-native.json"),
+    ("scripted expert", "expert.json"),
+]
+T = ["reach-v3"]
+
+
+def load(name):
+    return stats.outcomes(json.loads((HERE / name).read_text()), "none", T)
+
+
+base = load(ROWS[0][1])
+print("| run (training seed 0, 3000 steps) | success [95 %] | paired − 128 px, points [95 %] |")
+print("|---|---|---|")
+for label, name in ROWS:
+    if not (HERE / name).exists():
+        continue
+    x = load(name)
+    k, n = int(x.sum()), x.size
+    lo, hi = simlib.wilson_interval(k, n)
+    d = "" if name == ROWS[0][1] else "{:+.1f} [{:+.1f}, {:+.1f}]".format(*stats.paired_difference([x], [base]))
+    print(f"| {label} | {k}/{n}, {100 * k / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] | {d} |")
