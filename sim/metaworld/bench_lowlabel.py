@@ -168,9 +168,9 @@ def main() -> None:
     train_s = {v: [secs[f"{v}/{s}"] + (secs[f"{PLAN[v][0]}/{s}"] if PLAN[v][0] else 0.0) for s in seeds]
                for v in variants}
 
+    view, size = bs.data_recording(data["labelled"])
     eval_args = argparse.Namespace(tasks=args.tasks, eval_episodes=args.eval_episodes, shifts=args.shifts,
-                                   videos=args.eval_videos, threads=th, sample_noise=None,
-                                   view=bs.data_view(data["labelled"]), size=bs.data_size(data["labelled"]))
+                                   videos=args.eval_videos, threads=th, sample_noise=None, view=view, size=size)
     evals: dict[str, tuple[list[str], callable]] = {}
     for seed in seeds:
         for v in variants:

@@ -211,7 +211,8 @@ def main(argv=None) -> int:
     try:
         tasks = simlib.resolve_tasks(args.tasks)
         shift = simlib.VisualShift.parse(args.shift).name
-        writer = LeRobotV3Writer(args.out, fps=simlib.FPS, features=features(args.action_free, args.size), robot_type="sawyer",
+        writer_features = features(args.action_free, args.size)
+        writer = LeRobotV3Writer(args.out, fps=simlib.FPS, features=writer_features, robot_type="sawyer",
                                  crf=args.crf, gop=args.gop)
     except (simlib.SimError, DatasetWriteError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -236,7 +237,6 @@ def main(argv=None) -> int:
         "shift": shift,
         "tasks": {},
     }
-    writer_features = features(args.action_free, args.size)
     t_all = time.perf_counter()
     jobs = [
         (task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, args.hold, not args.no_progress, shift, args.view, args.size)

@@ -251,8 +251,8 @@ def test_size_records_frames_of_that_side_and_bench_sim_evaluates_at_it(tmp_path
     assert info["features"]["observation.image"]["shape"] == [64, 64, 3]
     with av.open(str(out / "videos/observation.image/chunk-000/file-000.mp4")) as c:
         assert next(c.decode(video=0)).to_ndarray(format="rgb24").shape == (64, 64, 3)
-    assert bench_sim.data_size(out) == 64
+    assert bench_sim.data_recording(out) == ("full", 64)
     # The module's default stays 128 px, and recordings from before the option read as 128.
     assert gen_demos.FEATURES["observation.image"]["shape"] == [128, 128, 3]
     (out / "expert_success.json").write_text(json.dumps({"view": "full"}))
-    assert bench_sim.data_size(out) == 128
+    assert bench_sim.data_recording(out) == ("full", 128)
