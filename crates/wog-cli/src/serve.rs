@@ -158,15 +158,20 @@ mod tests {
     fn backend() -> Arc<TrainedPolicy> {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/models/tiny.toml");
         let cfg = wog_model::PolicyConfig::from_file(&path).unwrap();
-        let policy = Policy::new(&cfg, wog_nn::Device::Cpu, 5).unwrap();
-        // The head's adaLN-Zero / final layers start at zero; perturb them so chunks depend on image and prompt.
-        wog_nn::manual_seed(9);
-        wog_nn::no_grad(|| {
-            for (name, mut t) in wog_nn::io::named_variables(&policy.vs) {
-                if name.starts_with("head.") {
-                    let _ = t.g_add_(&(t.randn_like() * 0.05));
+        // Both tests build two backends and compare them: the global generator is held from seeding to the last
+        // draw, or the other test's draws interleave and the "same" weights differ.
+        let policy = wog_nn::with_global_rng(|| {
+            let policy = Policy::new(&cfg, wog_nn::Device::Cpu, 5).unwrap();
+            // The head's adaLN-Zero / final layers start at zero; perturb them so chunks depend on image and prompt.
+            wog_nn::manual_seed(9);
+            wog_nn::no_grad(|| {
+                for (name, mut t) in wog_nn::io::named_variables(&policy.vs) {
+                    if name.starts_with("head.") {
+                        let _ = t.g_add_(&(t.randn_like() * 0.05));
+                    }
                 }
-            }
+            });
+            policy
         });
         Arc::new(TrainedPolicy::from_policy(policy, None))
     }

@@ -54,7 +54,13 @@ pub struct Policy {
 
 impl Policy {
     /// Builds the policy; parameters are random (seeded) unless the config names weights.
+    /// Holds libtorch's global generator throughout ([`wog_nn::with_global_rng`]), so policies built from one
+    /// seed on concurrent threads are equal.
     pub fn new(cfg: &PolicyConfig, device: Device, seed: u64) -> Result<Self> {
+        wog_nn::with_global_rng(|| Self::new_seeded(cfg, device, seed))
+    }
+
+    fn new_seeded(cfg: &PolicyConfig, device: Device, seed: u64) -> Result<Self> {
         let frozen = FrozenEncoders::for_policy(cfg, device, seed)?;
         wog_nn::manual_seed(seed.wrapping_add(1));
         let vs = VarStore::new(device);

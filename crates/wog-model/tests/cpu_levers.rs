@@ -7,8 +7,10 @@ use wog_model::{Objective, Policy};
 use wog_nn::{Device, Kind, Tensor};
 
 fn images(n: i64, s: i64) -> Tensor {
-    wog_nn::manual_seed(11);
-    Tensor::randint(256, [n, s, s, 3], (Kind::Uint8, Device::Cpu))
+    wog_nn::with_global_rng(|| {
+        wog_nn::manual_seed(11);
+        Tensor::randint(256, [n, s, s, 3], (Kind::Uint8, Device::Cpu))
+    })
 }
 
 #[test]

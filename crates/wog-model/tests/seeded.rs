@@ -18,8 +18,10 @@ fn policy() -> Policy {
 }
 
 fn images(n: i64) -> Tensor {
-    wog_nn::manual_seed(11);
-    Tensor::randint(256, [n, 32, 32, 3], (Kind::Uint8, Device::Cpu))
+    wog_nn::with_global_rng(|| {
+        wog_nn::manual_seed(11);
+        Tensor::randint(256, [n, 32, 32, 3], (Kind::Uint8, Device::Cpu))
+    })
 }
 
 #[test]

@@ -44,6 +44,30 @@ pub fn manual_seed(seed: u64) {
     tch::manual_seed(seed as i64);
 }
 
+static GLOBAL_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+thread_local! {
+    static HOLDS_GLOBAL_RNG: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` as the only user of libtorch's global generator among the callers of `with_global_rng`, so a
+/// seed-then-draw sequence (a seeded model's initialisation) is not interleaved with another thread's draws.
+/// Re-entrant: a nested call on the same thread runs `f` directly.
+pub fn with_global_rng<T>(f: impl FnOnce() -> T) -> T {
+    if HOLDS_GLOBAL_RNG.with(|h| h.get()) {
+        return f();
+    }
+    struct Held<'a>(#[allow(dead_code)] std::sync::MutexGuard<'a, ()>);
+    impl Drop for Held<'_> {
+        fn drop(&mut self) {
+            HOLDS_GLOBAL_RNG.with(|h| h.set(false));
+        }
+    }
+    let _held = Held(GLOBAL_RNG.lock().unwrap_or_else(|e| e.into_inner()));
+    HOLDS_GLOBAL_RNG.with(|h| h.set(true));
+    f()
+}
+
 /// Sets the number of intra-op threads libtorch uses on CPU.
 pub fn set_num_threads(n: usize) {
     tch::set_num_threads(n as i32);
@@ -108,5 +132,29 @@ mod tests {
         }
         assert!(matches!(parse_kind("bf16"), Ok(Kind::BFloat16)));
         assert!(matches!(parse_kind("fp8"), Err(NnError::BadDtype(_))));
+    }
+
+    /// Seed, then 200 small draws: the sequence one thread gets alone.
+    fn seeded_draws() -> Vec<f32> {
+        with_global_rng(|| {
+            manual_seed(42);
+            (0..200)
+                .map(|_| {
+                    std::thread::yield_now();
+                    f32::try_from(Tensor::randn([1], (Kind::Float, Device::Cpu))).unwrap()
+                })
+                .collect()
+        })
+    }
+
+    #[test]
+    fn seeded_draws_under_the_global_rng_are_not_interleaved_across_threads() {
+        let alone = seeded_draws();
+        let threads: Vec<_> = (0..4).map(|_| std::thread::spawn(seeded_draws)).collect();
+        for t in threads {
+            assert_eq!(t.join().unwrap(), alone, "another thread's draws interleaved");
+        }
+        // Re-entrant: a nested call on the holding thread does not deadlock.
+        assert_eq!(with_global_rng(|| with_global_rng(|| 3)), 3);
     }
 }

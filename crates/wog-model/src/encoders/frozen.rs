@@ -70,8 +70,10 @@ impl FrozenEncoders {
     /// The frozen encoders exactly as [`crate::Policy::new`] builds them for `seed` (random weights
     /// are seeded, so a feature cache built from these matches the policy's).
     pub fn for_policy(cfg: &crate::PolicyConfig, device: Device, seed: u64) -> Result<Self> {
-        wog_nn::manual_seed(seed);
-        Self::new(&cfg.future, cfg.vlm.image_size, device)
+        wog_nn::with_global_rng(|| {
+            wog_nn::manual_seed(seed);
+            Self::new(&cfg.future, cfg.vlm.image_size, device)
+        })
     }
 
     /// (encoder name, fingerprint of its weights, architecture, resolution and block) when the branch has
