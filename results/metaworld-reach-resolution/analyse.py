@@ -1,4 +1,4 @@
-"""Reach alone at three image resolutions (issue 12, twelfth session), paired on the same 40 held-out layouts
+"""Reach alone at three image resolutions (issue 12, twelfth session) and from a middle block of the tower (thirteenth), paired on the same 40 held-out layouts
 (MT1 seed 1, layouts 0-39): `.venvs/sim/bin/python results/metaworld-reach-resolution/analyse.py`.
 Each row: successes with a Wilson 95 % interval, and the paired difference to the 128 px run (bootstrap over layouts)."""
 import json
@@ -15,6 +15,7 @@ ROWS = [
     ("128 px frames, tower at 128 px (9x9 patches)", "r128.json"),
     ("128 px frames upsampled, tower at 224 px (16x16)", "r224-up.json"),
     ("224 px frames, tower at 224 px (16x16)", "r224-native.json"),
+    ("128 px, features of block 5 of 12 (thirteenth session)", "r128-block5.json"),
     ("scripted expert", "expert.json"),
 ]
 T = ["reach-v3"]

@@ -123,7 +123,9 @@ pub struct EncoderSpec {
     pub second_to_last: bool,
     /// Take features from this block (0-based, before the final norm) instead of the last: a ViT's middle blocks
     /// keep more of where small things are than its last, and the tower costs only the blocks it runs. Not with
-    /// `second_to_last`.
+    /// `second_to_last`. Measured on Meta-World's goal tasks (RESULTS.md, thirteenth session): DINOv2-S's block
+    /// 5 or 8 gives a ridge probe the goal at R² 0.39 within a task against 0.30 from the last, but a reach
+    /// policy trained on block 5 did worse (5 of 40 held-out layouts against 15).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub block: Option<i64>,
     /// Input resolution this encoder sees (frames are resized to it).
