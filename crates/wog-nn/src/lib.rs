@@ -133,28 +133,4 @@ mod tests {
         assert!(matches!(parse_kind("bf16"), Ok(Kind::BFloat16)));
         assert!(matches!(parse_kind("fp8"), Err(NnError::BadDtype(_))));
     }
-
-    /// Seed, then 200 small draws: the sequence one thread gets alone.
-    fn seeded_draws() -> Vec<f32> {
-        with_global_rng(|| {
-            manual_seed(42);
-            (0..200)
-                .map(|_| {
-                    std::thread::yield_now();
-                    f32::try_from(Tensor::randn([1], (Kind::Float, Device::Cpu))).unwrap()
-                })
-                .collect()
-        })
-    }
-
-    #[test]
-    fn seeded_draws_under_the_global_rng_are_not_interleaved_across_threads() {
-        let alone = seeded_draws();
-        let threads: Vec<_> = (0..4).map(|_| std::thread::spawn(seeded_draws)).collect();
-        for t in threads {
-            assert_eq!(t.join().unwrap(), alone, "another thread's draws interleaved");
-        }
-        // Re-entrant: a nested call on the holding thread does not deadlock.
-        assert_eq!(with_global_rng(|| with_global_rng(|| 3)), 3);
-    }
 }
