@@ -21,18 +21,19 @@ ROWS = [
 T = ["reach-v3"]
 
 
-def load(name):
-    return stats.outcomes(json.loads((HERE / name).read_text()), "none", T)
+def paired_table(rows, header, base_name, tasks=T):
+    """Print rows of (label, eval.py results path): successes with a Wilson interval, and each row's paired
+    difference to the first row (bootstrap over layouts)."""
+    outcomes = [(label, stats.outcomes(json.loads(path.read_text()), "none", tasks)) for label, path in rows if path.exists()]
+    base = outcomes[0][1]
+    print(f"| {header} | success [95 %] | paired − {base_name}, points [95 %] |")
+    print("|---|---|---|")
+    for i, (label, x) in enumerate(outcomes):
+        k, n = int(x.sum()), x.size
+        lo, hi = simlib.wilson_interval(k, n)
+        d = "" if i == 0 else "{:+.1f} [{:+.1f}, {:+.1f}]".format(*stats.paired_difference([x], [base]))
+        print(f"| {label} | {k}/{n}, {100 * k / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] | {d} |")
 
 
-base = load(ROWS[0][1])
-print("| run (training seed 0, 3000 steps) | success [95 %] | paired − 128 px, points [95 %] |")
-print("|---|---|---|")
-for label, name in ROWS:
-    if not (HERE / name).exists():
-        continue
-    x = load(name)
-    k, n = int(x.sum()), x.size
-    lo, hi = simlib.wilson_interval(k, n)
-    d = "" if name == ROWS[0][1] else "{:+.1f} [{:+.1f}, {:+.1f}]".format(*stats.paired_difference([x], [base]))
-    print(f"| {label} | {k}/{n}, {100 * k / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] | {d} |")
+if __name__ == "__main__":
+    paired_table([(label, HERE / name) for label, name in ROWS], "run (training seed 0, 3000 steps)", "128 px")
