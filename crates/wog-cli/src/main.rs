@@ -198,6 +198,13 @@ enum CacheCmd {
         batch: usize,
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// Views of every frame: the frame and N − 1 seeded crops / colour jitters, for a run with
+        /// `data.cache_views = N` (augmentation while training on cached features).
+        #[arg(long, default_value_t = 1)]
+        views: usize,
+        /// With --views: the training preset whose `data.loader.augment` draws the views (default: its defaults).
+        #[arg(long)]
+        train_config: Option<PathBuf>,
     },
 }
 
@@ -306,7 +313,7 @@ fn run(cli: Cli) -> Result<()> {
         }),
         Cmd::Dataset { cmd: DatasetCmd::Info { path, json } } => dataset::info(&path, json),
         Cmd::Dataset { cmd: DatasetCmd::Stats { path } } => dataset::stats(&path),
-        Cmd::Cache { cmd: CacheCmd::Build { dataset, model, seed, image_key, batch, device } } => {
+        Cmd::Cache { cmd: CacheCmd::Build { dataset, model, seed, image_key, batch, device, views, train_config } } => {
             dataset::cache_build(dataset::CacheArgs {
                 dataset: &dataset,
                 model: &model,
@@ -314,6 +321,8 @@ fn run(cli: Cli) -> Result<()> {
                 image_key: &image_key,
                 batch,
                 device: &device,
+                views,
+                train_config: train_config.as_deref(),
             })
         }
         Cmd::Launch { nproc, args } => launch::run(nproc, &args),

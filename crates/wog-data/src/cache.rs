@@ -2,6 +2,10 @@
 //! are stored as f16 [frames, tokens, dim] in one memory-mapped file, keyed by dataset + encoder + weights hash.
 //! A cache built from other weights, another encoder, or another version of the dataset (its metadata, and the
 //! size and head/tail bytes of every data and video file) is reported stale and rebuilt, never silently reused.
+//!
+//! A cache may hold several **views** of each frame ([`CacheViews`]): view 0 the frame as recorded, views 1.. the
+//! frame under a seeded random crop and colour jitter ([`Augment`]), so a run that reads cached features can still
+//! train on augmented images (the loader picks one view per sample); the file is then [frames, views, tokens, dim].
 
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -12,6 +16,10 @@ use memmap2::Mmap;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::augment::Augment;
 use crate::error::{file_err, DataError, Result};
 use crate::image::Image;
 use crate::lerobot::LeRobotDataset;
@@ -30,6 +38,55 @@ pub struct CacheMeta {
     pub tokens: usize,
     pub dim: usize,
     pub dtype: String,
+    /// Augmented views beside each frame (absent: the frame alone, one view).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub views: Option<CacheViews>,
+}
+
+/// `count` views of every frame: view 0 the frame itself, view v ≥ 1 the frame under `augment` drawn from a
+/// ChaCha8 generator seeded with `seed` on stream `frame * count + v` (the same views on every machine).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CacheViews {
+    pub count: usize,
+    pub augment: Augment,
+    pub seed: u64,
+}
+
+impl CacheViews {
+    /// `count` views under `augment` (its crop and jitter; `enabled` and `apply_to_future` are not part of a view).
+    pub fn new(count: usize, augment: &Augment, seed: u64) -> Result<Self> {
+        if count < 2 {
+            return Err(DataError::Input(format!("cache views: {count} views, need at least 2 (view 0 is the frame itself)")));
+        }
+        Ok(Self { count, augment: Augment { enabled: true, apply_to_future: false, ..augment.clone() }, seed })
+    }
+
+    /// The folder of this view set beside the one-view cache `base`: `<base>-views<count>-<8 hex of the augment>`.
+    pub fn dir(&self, base: &Path) -> PathBuf {
+        let key = serde_json::to_string(self).unwrap_or_default();
+        let hex = format!("{:x}", Sha256::digest(key.as_bytes()));
+        let name = base.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        base.with_file_name(format!("{name}-views{}-{}", self.count, &hex[..8]))
+    }
+
+    /// The `count` images of one frame (global index `g`): the frame, then its augmented views.
+    pub fn images(&self, g: usize, frame: &Image) -> Vec<Image> {
+        let mut out = vec![frame.clone()];
+        for v in 1..self.count {
+            let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
+            rng.set_stream((g * self.count + v) as u64);
+            out.push(self.augment.draw(&mut rng).apply(frame));
+        }
+        out
+    }
+}
+
+impl CacheMeta {
+    /// Views per frame (1 without augmented views).
+    pub fn views(&self) -> usize {
+        self.views.as_ref().map_or(1, |v| v.count)
+    }
 }
 
 /// A built cache, memory-mapped.
@@ -135,15 +192,15 @@ impl FeatureCache {
         let f = std::fs::File::open(&fpath).map_err(|e| file_err(&fpath, format!("cannot open: {e}")))?;
         // SAFETY: the file is only ever replaced by rename, never written in place, while mapped.
         let map = unsafe { Mmap::map(&f) }.map_err(|e| file_err(&fpath, format!("cannot map: {e}")))?;
-        let want = meta.frames * meta.tokens * meta.dim * 2;
+        let want = meta.frames * meta.views() * meta.tokens * meta.dim * 2;
         if map.len() != want {
             return Err(file_err(&fpath, format!("{} bytes, expected {want} (truncated cache)", map.len())));
         }
         Ok(Self { dir: dir.to_path_buf(), meta, map })
     }
 
-    /// Run `encoder` over every frame of `image_key` (batches of `batch` frames, [n, tokens, dim] f32 out) and
-    /// write the cache atomically (temp files, then rename).
+    /// Run `encoder` over every frame of `image_key` (batches of `batch` images, [n, tokens, dim] f32 out; with
+    /// `views`, over each frame's views) and write the cache atomically (temp files, then rename).
     #[allow(clippy::too_many_arguments)]
     pub fn build(
         dir: &Path,
@@ -153,6 +210,7 @@ impl FeatureCache {
         weights_hash: &str,
         (tokens, dim): (usize, usize),
         batch: usize,
+        views: Option<&CacheViews>,
         encoder: &mut dyn FnMut(&[Image]) -> Result<Vec<f32>>,
         progress: Option<&ProgressBar>,
     ) -> Result<Self> {
@@ -162,11 +220,18 @@ impl FeatureCache {
         let file = std::fs::File::create(&tmp).map_err(|e| file_err(&tmp, format!("cannot create: {e}")))?;
         let mut w = std::io::BufWriter::new(file);
         let per = tokens * dim;
+        let count = views.map_or(1, |v| v.count);
         let mut written = 0;
         for ep in 0..ds.num_episodes() {
             let frames = ds.episode_frames(ep, image_key)?;
-            for chunk in frames.chunks(batch.max(1)) {
-                let out = encoder(chunk)?;
+            let from = ds.episode(ep).from;
+            for (c, frames) in frames.chunks(batch.div_ceil(count).max(1)).enumerate() {
+                let g0 = from + c * batch.div_ceil(count).max(1);
+                let chunk: Vec<Image> = match views {
+                    Some(v) => frames.iter().enumerate().flat_map(|(i, f)| v.images(g0 + i, f)).collect(),
+                    None => frames.to_vec(),
+                };
+                let out = encoder(&chunk)?;
                 if out.len() != chunk.len() * per {
                     return Err(DataError::Encoder {
                         name: encoder_name.into(),
@@ -185,9 +250,9 @@ impl FeatureCache {
                     bytes.extend_from_slice(&f16::from_f32(v).to_bits().to_le_bytes());
                 }
                 w.write_all(&bytes).map_err(|e| file_err(&tmp, format!("cannot write: {e}")))?;
-                written += chunk.len();
+                written += frames.len();
                 if let Some(p) = progress {
-                    p.inc(chunk.len() as u64);
+                    p.inc(frames.len() as u64);
                 }
             }
         }
@@ -204,6 +269,7 @@ impl FeatureCache {
             tokens,
             dim,
             dtype: "f16".into(),
+            views: views.cloned(),
         };
         let mpath = dir.join("meta.json");
         let mtmp = dir.join("meta.json.tmp");
@@ -223,19 +289,22 @@ impl FeatureCache {
         weights_hash: &str,
         shape: (usize, usize),
         batch: usize,
+        views: Option<&CacheViews>,
         encoder: &mut dyn FnMut(&[Image]) -> Result<Vec<f32>>,
         progress: Option<&ProgressBar>,
     ) -> Result<(Self, bool)> {
         match Self::open(dir, ds, encoder_name, weights_hash) {
-            Ok(c) if c.meta.tokens == shape.0 && c.meta.dim == shape.1 && c.meta.image_key == image_key => {
+            Ok(c) if (c.meta.tokens, c.meta.dim) == shape
+                && c.meta.image_key == image_key
+                && c.meta.views.as_ref() == views =>
+            {
                 Ok((c, false))
             }
             Ok(_) | Err(DataError::StaleCache { .. }) | Err(DataError::File { .. }) => {
                 tracing::info!("feature cache {}: building", dir.display());
-                Ok((
-                    Self::build(dir, ds, image_key, encoder_name, weights_hash, shape, batch, encoder, progress)?,
-                    true,
-                ))
+                let cache =
+                    Self::build(dir, ds, image_key, encoder_name, weights_hash, shape, batch, views, encoder, progress)?;
+                Ok((cache, true))
             }
             Err(e) => Err(e),
         }
@@ -245,17 +314,23 @@ impl FeatureCache {
         &self.dir
     }
 
-    /// [tokens, dim] features of global frame `g`, as f32.
+    /// [tokens, dim] features of global frame `g` (its view 0, the frame as recorded), as f32.
     pub fn frame(&self, g: usize) -> Vec<f32> {
-        let per = self.meta.tokens * self.meta.dim;
-        let b = &self.map[g * per * 2..(g + 1) * per * 2];
-        b.chunks_exact(2).map(|c| f16::from_bits(u16::from_le_bytes([c[0], c[1]])).to_f32()).collect()
+        let mut out = Vec::with_capacity(self.meta.tokens * self.meta.dim);
+        self.extend_view(g, 0, &mut out);
+        out
     }
 
-    /// Append [tokens, dim] features of global frame `g` to `out`.
+    /// Append [tokens, dim] features of global frame `g` (view 0) to `out`.
     pub fn extend_frame(&self, g: usize, out: &mut Vec<f32>) {
+        self.extend_view(g, 0, out);
+    }
+
+    /// Append [tokens, dim] features of view `v` (< `meta.views()`) of global frame `g` to `out`.
+    pub fn extend_view(&self, g: usize, v: usize, out: &mut Vec<f32>) {
         let per = self.meta.tokens * self.meta.dim;
-        let b = &self.map[g * per * 2..(g + 1) * per * 2];
+        let at = (g * self.meta.views() + v) * per * 2;
+        let b = &self.map[at..at + per * 2];
         out.extend(b.chunks_exact(2).map(|c| f16::from_bits(u16::from_le_bytes([c[0], c[1]])).to_f32()));
     }
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
-use crate::cache::FeatureCache;
+use crate::cache::{CacheViews, FeatureCache};
 use crate::error::Result;
 use crate::image::Image;
 use crate::lerobot::{stats, video, writer, LeRobotDataset};
@@ -103,8 +103,9 @@ pub fn dataset_stats(path: &Path) -> Result<NormStats> {
     Ok(fresh)
 }
 
-/// `wog cache build --dataset PATH --encoders ...`: run one frozen encoder over every frame (with a progress
-/// bar) unless a valid cache exists; returns the cache folder. `encoder` maps [n] frames to [n, tokens, dim].
+/// `wog cache build --dataset PATH --model ... [--views N]`: run one frozen encoder over every frame (each of its
+/// `views`, when given) with a progress bar, unless a valid cache exists; returns the cache folder. `encoder` maps
+/// [n] images to [n, tokens, dim].
 #[allow(clippy::too_many_arguments)]
 pub fn cache_build(
     path: &Path,
@@ -113,10 +114,12 @@ pub fn cache_build(
     weights_hash: &str,
     shape: (usize, usize),
     batch: usize,
+    views: Option<&CacheViews>,
     encoder: &mut dyn FnMut(&[Image]) -> Result<Vec<f32>>,
 ) -> Result<PathBuf> {
     let ds = LeRobotDataset::open(path)?;
-    let dir = FeatureCache::default_dir(&ds, encoder_name, weights_hash);
+    let base = FeatureCache::default_dir(&ds, encoder_name, weights_hash);
+    let dir = views.map_or(base.clone(), |v| v.dir(&base));
     let pb = ProgressBar::new(ds.num_frames() as u64);
     pb.set_style(
         ProgressStyle::with_template("{prefix} [{bar:40}] {pos}/{len} frames {per_sec} eta {eta}")
@@ -131,6 +134,7 @@ pub fn cache_build(
         weights_hash,
         shape,
         batch,
+        views,
         encoder,
         Some(&pb),
     )?;

@@ -18,7 +18,7 @@ pub mod norm;
 pub mod sample;
 
 pub use augment::Augment;
-pub use cache::FeatureCache;
+pub use cache::{CacheViews, FeatureCache};
 pub use error::{DataError, Result};
 pub use image::Image;
 pub use lerobot::{EpisodeMeta, LeRobotDataset, LeRobotWriter};

@@ -38,6 +38,10 @@ pub struct Source {
     /// Also serve the current frame's cached features (`Batch::image_features`) instead of decoding it:
     /// for a VLM whose frozen vision tower is the cached encoder. Needs `cache`.
     pub cache_current: bool,
+    /// With `cache_current` and a cache of several views (`CacheViews`): each sample's current frame is one of
+    /// them drawn at random (training on augmented views); false: view 0, the frame as recorded (held-out
+    /// evaluation). Future frames are always view 0.
+    pub draw_views: bool,
     /// [episodes] sampling weight of each episode's frames relative to the others' (None: every frame alike).
     pub episode_weights: Option<Arc<Vec<f64>>>,
 }
@@ -263,7 +267,8 @@ impl Shared {
                     }
                     let from = ds.episode(ep).from;
                     if !spec.decode_current {
-                        c.extend_frame(from + t, &mut o.image_features);
+                        let v = if src.draw_views && c.meta.views() > 1 { rng.gen_range(0..c.meta.views()) } else { 0 };
+                        c.extend_view(from + t, v, &mut o.image_features);
                     }
                     for &i in &s.future_frame_idx {
                         c.extend_frame(from + i, &mut o.future_features);
@@ -396,6 +401,7 @@ impl Loader {
                 cache: None,
                 frames: None,
                 cache_current: false,
+                draw_views: false,
                 episode_weights,
             });
         }

@@ -16,11 +16,33 @@ pub struct CacheArgs<'a> {
     pub image_key: &'a str,
     pub batch: usize,
     pub device: &'a str,
+    /// Views of every frame (≥ 2: the frame and `views − 1` augmented copies, `wog_data::CacheViews`; 0 or 1: the
+    /// frame alone).
+    pub views: usize,
+    /// With `views`: the training preset whose `data.loader.augment` draws the views (default: the loader's
+    /// default augmentation, OpenVLA's crop and colour jitter).
+    pub train_config: Option<&'a Path>,
+}
+
+/// The views `a` asks for, drawn as the training run that reads them will expect (`data.cache_views`).
+fn views(a: &CacheArgs<'_>) -> Result<Option<wog_data::CacheViews>> {
+    if a.views <= 1 {
+        return Ok(None);
+    }
+    let augment = match a.train_config {
+        None => wog_data::Augment::default(),
+        Some(p) => match crate::config::TrainConfig::load(p, &[])?.data {
+            crate::data::DataConfig::Lerobot(l) => l.loader.augment,
+            _ => return Err(TrainError::Config(format!("{}: not a LeRobot training preset", p.display()))),
+        },
+    };
+    Ok(Some(wog_data::CacheViews::new(a.views, &augment, 0)?))
 }
 
 /// The model's single per-frame frozen encoder, built exactly as `Policy::new` builds it for `seed`, run once
 /// over every frame of the dataset (`wog cache build`); returns the cache folder.
 pub fn build(a: CacheArgs<'_>) -> Result<PathBuf> {
+    let views = views(&a)?;
     let device = wog_nn::parse_device(a.device)?;
     let cfg = PolicyConfig::from_file(a.model)?;
     let frozen = FrozenEncoders::for_policy(&cfg, device, a.seed)?;
@@ -62,6 +84,7 @@ pub fn build(a: CacheArgs<'_>) -> Result<PathBuf> {
         &hash,
         (tokens as usize, dim as usize),
         a.batch.max(1),
+        views.as_ref(),
         &mut encode,
     )?;
     Ok(dir)

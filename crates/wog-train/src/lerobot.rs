@@ -30,9 +30,16 @@ pub struct LerobotConfig {
     pub feature_cache: bool,
     /// With `feature_cache`: also read the current frame's features from the cache instead of decoding
     /// it, for a VLM whose single vision tower is the cached encoder, frozen (checked before the first
-    /// step). Inference still encodes the live frame with the tower. No image augmentation then.
+    /// step). Inference still encodes the live frame with the tower. Image augmentation then needs
+    /// `cache_views`.
     #[serde(default)]
     pub cache_current_frame: bool,
+    /// With `cache_current_frame` and `loader.augment` on: the cache holds this many views of every frame (the
+    /// frame and `cache_views − 1` crops / colour jitters drawn from `loader.augment`; `wog cache build --views N`),
+    /// and each training sample reads one of them at random; the held-out split reads the frames as recorded.
+    /// 0 or 1: one view, no augmentation.
+    #[serde(default)]
+    pub cache_views: usize,
     /// Hold out every N-th episode of each dataset (N ≥ 2) for evaluation (held-out flow loss and the
     /// per-query condition cosine every `run.eval_every` steps); 0 trains on every episode.
     #[serde(default)]
@@ -83,14 +90,14 @@ impl LerobotSource {
         let mut lc = cfg.loader.clone();
         lc.batch_size = batch_size;
         lc.seed = seed;
+        let views = cache_views(cfg)?;
+        if views.is_some() {
+            // The augmentation is in the cache's views; the loader has no pixels to augment.
+            lc.augment.enabled = false;
+        }
         let mut loader = Loader::from_mixture(&mix, &root, &cfg.sample, lc.clone())?;
         if cfg.cache_current_frame && !cfg.feature_cache {
             return Err(TrainError::Config("data.cache_current_frame needs data.feature_cache = true".into()));
-        }
-        if cfg.cache_current_frame && lc.augment.enabled {
-            return Err(TrainError::Config(
-                "data.cache_current_frame reads precomputed features: turn off data.loader.augment".into(),
-            ));
         }
         if cfg.feature_cache {
             let (enc, hash) = cache_key.ok_or_else(|| {
@@ -99,7 +106,7 @@ impl LerobotSource {
                         .into(),
                 )
             })?;
-            loader = attach_cache(loader, enc, hash, cfg.cache_current_frame, lc.clone())?;
+            loader = attach_cache(loader, enc, hash, cfg.cache_current_frame, views.as_ref(), lc.clone())?;
         }
         let mut held = None;
         if cfg.held_out_every > 0 {
@@ -120,7 +127,9 @@ impl LerobotSource {
                                 s.dataset.num_episodes()
                             )));
                         }
-                        Ok(wog_data::Source { frames: Some(Arc::new(f)), ..s.clone() })
+                        // The held-out side is evaluated on the frames as recorded, never an augmented view.
+                        let draw_views = s.draw_views && !held_out;
+                        Ok(wog_data::Source { frames: Some(Arc::new(f)), draw_views, ..s.clone() })
                     })
                     .collect()
             };
@@ -138,19 +147,65 @@ fn dataset_name(p: &std::path::Path) -> String {
     p.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "dataset".into())
 }
 
-/// Re-creates the loader with every source reading its future frames from its feature cache.
-fn attach_cache(loader: Loader, encoder: &str, hash: &str, current: bool, lc: LoaderConfig) -> Result<Loader> {
+/// The augmented views the config asks the cache for (None: one view, the frame as recorded).
+fn cache_views(cfg: &LerobotConfig) -> Result<Option<wog_data::CacheViews>> {
+    let aug = &cfg.loader.augment;
+    match (cfg.cache_current_frame, aug.enabled, cfg.cache_views > 1) {
+        (_, _, false) if cfg.cache_current_frame && aug.enabled => Err(TrainError::Config(
+            "data.cache_current_frame reads precomputed features: turn off data.loader.augment, or cache augmented \
+             views of every frame (data.cache_views = N, built by `wog cache build --views N`)"
+                .into(),
+        )),
+        (_, _, false) => Ok(None),
+        (false, _, true) | (_, false, true) => Err(TrainError::Config(
+            "data.cache_views needs data.cache_current_frame = true and data.loader.augment.enabled = true (the views \
+             are drawn from it)"
+                .into(),
+        )),
+        (true, true, true) if aug.apply_to_future => Err(TrainError::Config(
+            "data.cache_views: cached future frames are the frames as recorded; set data.loader.augment.apply_to_future = false"
+                .into(),
+        )),
+        (true, true, true) => Ok(Some(wog_data::CacheViews::new(cfg.cache_views, aug, 0)?)),
+    }
+}
+
+/// Re-creates the loader with every source reading its future frames from its feature cache (with `views`, the
+/// cache of that many views per frame, from which training samples draw their current frame).
+fn attach_cache(
+    loader: Loader,
+    encoder: &str,
+    hash: &str,
+    current: bool,
+    views: Option<&wog_data::CacheViews>,
+    lc: LoaderConfig,
+) -> Result<Loader> {
     let probs = loader.probs().to_vec();
     let mut sources = Vec::new();
     for s in loader.sources() {
-        let dir = wog_data::FeatureCache::default_dir(&s.dataset, encoder, hash);
-        let cache = wog_data::FeatureCache::open(&dir, &s.dataset, encoder, hash).map_err(|e| {
-            TrainError::Config(format!(
-                "{e} — build it first: wog cache build --dataset {} --model <this run's model preset>",
-                s.dataset.root().display()
-            ))
-        })?;
-        sources.push(wog_data::Source { cache: Some(Arc::new(cache)), cache_current: current, ..s.clone() });
+        let base = wog_data::FeatureCache::default_dir(&s.dataset, encoder, hash);
+        let dir = views.map_or(base.clone(), |v| v.dir(&base));
+        let build = match views {
+            Some(v) => format!(" --views {} (the augmentation of this run's data.loader.augment: --train-config)", v.count),
+            None => String::new(),
+        };
+        let cache = wog_data::FeatureCache::open(&dir, &s.dataset, encoder, hash)
+            .and_then(|c| match c.meta.views.as_ref() == views {
+                true => Ok(c),
+                false => Err(wog_data::DataError::StaleCache {
+                    path: dir.clone(),
+                    reason: "built with other augmented views than this run's data.cache_views / data.loader.augment"
+                        .into(),
+                }),
+            })
+            .map_err(|e| {
+                TrainError::Config(format!(
+                    "{e} — build it first: wog cache build --dataset {} --model <this run's model preset>{build}",
+                    s.dataset.root().display()
+                ))
+            })?;
+        let draw_views = views.is_some();
+        sources.push(wog_data::Source { cache: Some(Arc::new(cache)), cache_current: current, draw_views, ..s.clone() });
     }
     drop(loader);
     Ok(Loader::new(sources, probs, lc)?)

@@ -105,6 +105,21 @@ fn an_encoder_set_whose_cached_features_are_missing_fails_with_one_line() {
     for set in ["dino-siglip", "dino-vae"] {
         one_line(wog_train::Trainer::new(cfg(set), false).err().unwrap(), &["data.feature_cache", "one per-frame"]);
     }
+    // Augmentation over cached features needs cached views, and cached views need the augmentation; a run asking
+    // for views nobody built is told the --views command.
+    let cur = |extra: &[&str]| {
+        let f = dir.join("dino.toml");
+        let mut sets = vec![format!("run.out_dir=\"{}\"", dir.join("run").display()), "model_patch.head.action_dim=4".into()];
+        sets.push("data.cache_current_frame=true".into());
+        sets.extend(extra.iter().map(|s| s.to_string()));
+        wog_train::Trainer::new(wog_train::TrainConfig::load(&f, &sets).unwrap(), false).err().unwrap()
+    };
+    one_line(cur(&["data.loader.augment.enabled=true"]), &["data.loader.augment", "data.cache_views", "--views"]);
+    one_line(cur(&["data.cache_views=4"]), &["data.cache_views", "data.loader.augment.enabled"]);
+    one_line(
+        cur(&["data.cache_views=4", "data.loader.augment.enabled=true", "data.loader.augment.apply_to_future=true"]),
+        &["apply_to_future"],
+    );
     assert!(!dir.join("run").exists(), "nothing was written before failing");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -151,7 +151,7 @@ fn main() -> wog_data::Result<()> {
             };
             let t = Instant::now();
             let (c, built) =
-                FeatureCache::open_or_build(&dir, &ds, key, "toy", "bench", (16, 64), 64, &mut toy_encoder, None)?;
+                FeatureCache::open_or_build(&dir, &ds, key, "toy", "bench", (16, 64), 64, None, &mut toy_encoder, None)?;
             if built {
                 println!("built feature cache (16x64 f16 per frame) in {:.1}s", t.elapsed().as_secs_f64());
             }
@@ -170,6 +170,7 @@ fn main() -> wog_data::Result<()> {
             cache,
             frames: None,
             cache_current: false,
+            draw_views: false,
             episode_weights: None,
         };
         let cfg = LoaderConfig { batch_size: bs, workers, prefetch: 4, seed: 0, ..Default::default() };

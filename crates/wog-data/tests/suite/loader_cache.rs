@@ -19,6 +19,7 @@ fn source(ds: Arc<LeRobotDataset>, cache: Option<Arc<FeatureCache>>) -> Source {
         cache,
         frames: None,
         cache_current: false,
+        draw_views: false,
         episode_weights: None,
     }
 }
@@ -85,11 +86,11 @@ fn feature_cache_is_used_and_rebuilt_when_stale() {
         encoder(f)
     };
     let (cache, built) =
-        FeatureCache::open_or_build(&cdir, &ds, "observation.image", "toy", "abc123", (2, 3), 4, &mut enc, None)
+        FeatureCache::open_or_build(&cdir, &ds, "observation.image", "toy", "abc123", (2, 3), 4, None, &mut enc, None)
             .unwrap();
     assert!(built);
     let (_, built) =
-        FeatureCache::open_or_build(&cdir, &ds, "observation.image", "toy", "abc123", (2, 3), 4, &mut enc, None)
+        FeatureCache::open_or_build(&cdir, &ds, "observation.image", "toy", "abc123", (2, 3), 4, None, &mut enc, None)
             .unwrap();
     assert!(!built, "a valid cache is reused");
     assert_eq!(calls, 16, "the encoder ran once per frame");
@@ -133,10 +134,91 @@ fn feature_cache_is_used_and_rebuilt_when_stale() {
     let e = FeatureCache::open(&cdir, &ds2, "toy", "abc123").err().unwrap();
     assert!(matches!(e, wog_data::DataError::StaleCache { .. }), "{e}");
     let (c2, built) =
-        FeatureCache::open_or_build(&cdir, &ds2, "observation.image", "toy", "abc123", (2, 3), 4, &mut encoder, None)
+        FeatureCache::open_or_build(&cdir, &ds2, "observation.image", "toy", "abc123", (2, 3), 4, None, &mut encoder, None)
             .unwrap();
     assert!(built);
     assert_eq!(c2.meta.frames, 19);
+}
+
+/// A cache of augmented views (`CacheViews`): view 0 is the plain cache's frame, views 1.. are the encoder over
+/// the seeded crops / jitters of that frame; other views make the cache stale; a training source draws its current
+/// frame from all views, a held-out one (`draw_views` off) reads view 0 only; future frames are always view 0.
+#[test]
+fn augmented_views_are_cached_and_drawn_for_training_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write(&root, &[10, 6], wog_data::lerobot::ImageStorage::Png);
+    let ds = Arc::new(LeRobotDataset::open(&root).unwrap());
+    let base = FeatureCache::default_dir(&ds, "toy", "abc123");
+    let (plain, _) =
+        FeatureCache::open_or_build(&base, &ds, "observation.image", "toy", "abc123", (2, 3), 4, None, &mut encoder, None)
+            .unwrap();
+    let views = wog_data::CacheViews::new(4, &wog_data::Augment::default(), 0).unwrap();
+    assert!(wog_data::CacheViews::new(1, &wog_data::Augment::default(), 0).is_err());
+    let vdir = views.dir(&base);
+    assert_ne!(vdir, base);
+    let mut calls = 0;
+    let mut enc = |f: &[Image]| {
+        calls += f.len();
+        encoder(f)
+    };
+    let (cache, built) = FeatureCache::open_or_build(
+        &vdir, &ds, "observation.image", "toy", "abc123", (2, 3), 6, Some(&views), &mut enc, None,
+    )
+    .unwrap();
+    assert!(built);
+    let cache = Arc::new(cache);
+    assert_eq!(calls, 16 * 4, "the encoder ran once per view of every frame");
+    assert_eq!((cache.meta.frames, cache.meta.views()), (16, 4));
+    let view = |g: usize, v: usize| {
+        let mut out = Vec::new();
+        cache.extend_view(g, v, &mut out);
+        out
+    };
+    for g in 0..16 {
+        assert_eq!(view(g, 0), plain.frame(g), "view 0 is the frame as recorded");
+        assert_eq!(cache.frame(g), plain.frame(g));
+    }
+    // Views 1.. are the encoder over the seeded augmentations of the frame (frame 12 is episode 1's t = 2).
+    let imgs = views.images(12, &picture(1, 2));
+    assert_eq!(imgs.len(), 4);
+    for v in 1..4 {
+        let want = encoder(&imgs[v..v + 1]).unwrap();
+        for (a, w) in view(12, v).iter().zip(&want) {
+            assert!((a - w).abs() <= w.abs() * 1e-3 + 1e-3, "view {v}: {a} vs {w}");
+        }
+        assert_ne!(view(12, v), view(12, 0), "view {v} is not the frame itself");
+    }
+    // Another view set lives in a folder of its own; the same views are reused.
+    let three = wog_data::CacheViews::new(3, &wog_data::Augment::default(), 0).unwrap();
+    assert_ne!(three.dir(&base), vdir);
+    let (_, built) = FeatureCache::open_or_build(
+        &vdir, &ds, "observation.image", "toy", "abc123", (2, 3), 6, Some(&views), &mut encoder, None,
+    )
+    .unwrap();
+    assert!(!built, "the same views are reused");
+    // Training draws the current frame from every view; held-out reads view 0; futures are view 0.
+    let drawn = |draw_views: bool| {
+        let cfg = LoaderConfig { batch_size: 8, workers: 1, seed: 2, ..Default::default() };
+        let src = Source { cache_current: true, draw_views, ..source(ds.clone(), Some(cache.clone())) };
+        let mut l = Loader::new(vec![src], vec![1.0], cfg).unwrap();
+        let mut seen = [0usize; 4];
+        for _ in 0..8 {
+            let b = l.next_batch().unwrap();
+            for (i, (ep, t)) in b.positions.iter().enumerate() {
+                let g = ds.episode(*ep).from + t;
+                let got = &b.image_features[i * 6..(i + 1) * 6];
+                let v = (0..4).find(|&v| view(g, v) == got).expect("the features of one of the frame's views");
+                seen[v] += 1;
+                let f = (t + 4).min(ds.episode(*ep).length - 1);
+                assert_eq!(&b.future_features[i * 4 * 6..i * 4 * 6 + 6], &plain.frame(ds.episode(*ep).from + f)[..]);
+            }
+        }
+        seen
+    };
+    let train = drawn(true);
+    assert!(train.iter().all(|&n| n >= 8), "64 training draws cover each of 4 views: {train:?}");
+    assert_eq!(drawn(false), [64, 0, 0, 0], "held-out samples read the frame as recorded");
 }
 
 #[test]
