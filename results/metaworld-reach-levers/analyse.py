@@ -1,0 +1,27 @@
+"""Reach alone, 20 demos, 3000 steps (issue 12, fifteenth session): what moves held-out reach — augmented views of the
+cached frames, the conditions in the DiT's adaLN, weight decay, and the same head given the true state — paired on the
+40 held-out layouts of `../metaworld-reach-resolution/` (MT1 seed 1, layouts 0-39):
+`.venvs/sim/bin/python results/metaworld-reach-levers/analyse.py`.
+Each row: successes with a Wilson 95 % interval, and the paired difference to the seed-0 default run (bootstrap over
+layouts); the seed-1 default row is that difference for training noise alone."""
+import importlib.util
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+_spec = importlib.util.spec_from_file_location("resolution", HERE.parent / "metaworld-reach-resolution/analyse.py")
+resolution = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(resolution)
+
+ROWS = [
+    ("default recipe, seed 0 (twelfth session)", HERE.parent / "metaworld-reach-resolution/r128.json"),
+    ("default recipe, **seed 1**", HERE / "base-s1.json"),
+    ("8 cached views (crop 0.9 + colour jitter), seed 0", HERE / "views8-s0.json"),
+    ("z and state in every block's adaLN, seed 0", HERE / "adaln-s0.json"),
+    ("weight decay 0.5, seed 0", HERE / "wd-s0.json"),
+    ("head given the true 39-D state instead of z, seed 0", HERE / "oracle-s0.json"),
+    ("… and the state in every block's adaLN, seed 0", HERE / "oracle-adaln-s0.json"),
+    ("scripted expert", HERE.parent / "metaworld-reach-resolution/expert.json"),
+]
+
+if __name__ == "__main__":
+    resolution.paired_table(ROWS, "run (reach alone, 20 demos, 3000 steps)", "seed-0 default")
