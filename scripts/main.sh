@@ -12,8 +12,8 @@ source scripts/env.sh
 export MUJOCO_GL=egl
 tasks="${WOG_MAIN_TASKS:-reach-v3,button-press-topdown-v3}"
 episodes="${WOG_MAIN_EPISODES:-20}"
-steps="${WOG_MAIN_STEPS:-1500}"  # per stage (the comparison gives WoG 3000 a stage on 10 tasks); ~4 min each on 2 cores
-# before repeats 8 became cpu-base.toml's recipe, which costs ~2.4x a step (bench/results/train.md); not timed end to end since
+steps="${WOG_MAIN_STEPS:-1500}"  # per stage (the comparison gives WoG 3000 a stage on 10 tasks); ~6 min each on 2 cores at
+# the recipe (repeats 8 + EMA); 15.3 min end to end with set-up done and wog built (results/metaworld-main-job/)
 out="${WOG_MAIN_OUT:-runs/main}"  # the test command's smoke run uses a folder under target/, never runs/main
 mkdir -p "$out"
 
