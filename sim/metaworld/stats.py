@@ -71,6 +71,24 @@ def paired_difference(a: list[np.ndarray], b: list[np.ndarray], n_boot: int = N_
     return 100 * float(point), 100 * float(lo), 100 * float(hi)
 
 
+def paired_table(rows: list, header: str, base_name: str, tasks: list[str], cond: str = "none") -> None:
+    """Print a markdown table of rows (label, eval.py results.json path; missing files are skipped): successes with
+    a Wilson 95 % interval, and each row's paired difference to the first row (one seed each, bootstrap over layouts)."""
+    import json
+
+    from simlib import wilson_interval
+
+    got = [(label, outcomes(json.loads(path.read_text()), cond, tasks)) for label, path in rows if path.exists()]
+    base = got[0][1]
+    print(f"| {header} | success [95 %] | paired − {base_name}, points [95 %] |")
+    print("|---|---|---|")
+    for i, (label, x) in enumerate(got):
+        k, n = int(x.sum()), x.size
+        lo, hi = wilson_interval(k, n)
+        d = "" if i == 0 else "{:+.1f} [{:+.1f}, {:+.1f}]".format(*paired_difference([x], [base]))
+        print(f"| {label} | {k}/{n}, {100 * k / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] | {d} |")
+
+
 def main() -> None:
     """`stats.py A.json B.json [...]`: each eval.py results.json's suite average with its interval, and every
     policy after the first against the first, paired on the layouts (one training seed each; the same layouts)."""

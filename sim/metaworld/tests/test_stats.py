@@ -1,6 +1,8 @@
 """The bootstrap intervals of sim/metaworld/stats.py: a paired difference of identical runs is exactly 0, of
-all-success vs all-failure exactly 100 points; intervals contain the point and shrink with more episodes."""
+all-success vs all-failure exactly 100 points; intervals contain the point and shrink with more episodes; the
+paired markdown table of the results analyses."""
 
+import json
 import sys
 from pathlib import Path
 
@@ -41,3 +43,17 @@ def test_outcomes_reads_eval_results_per_task():
     x = stats.outcomes(res, "none", ["a", "b"])
     assert x.tolist() == [[1.0, 0.0], [1.0, 1.0]]
     assert stats.outcomes(res, "camera", ["a"]) is None
+
+
+def test_paired_table_rows_count_successes_and_differ_from_the_first(tmp_path, capsys):
+    def results(per_episode):
+        return {"conditions": {"none": {"tasks": {"reach-v3": {"per_episode": per_episode}}}}}
+
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(results([True, False, False, False])))
+    b.write_text(json.dumps(results([True, True, True, False])))
+    stats.paired_table([("base", a), ("other", b), ("missing", tmp_path / "none.json")], "run", "base", ["reach-v3"])
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 4, lines  # header, rule, two rows: the missing file is skipped
+    assert lines[2].startswith("| base | 1/4, 25 % [") and lines[2].endswith("|  |")
+    assert lines[3].startswith("| other | 3/4, 75 % [") and "| +50.0 [" in lines[3]
