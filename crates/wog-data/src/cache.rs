@@ -57,7 +57,9 @@ impl CacheViews {
     /// `count` views under `augment` (its crop and jitter; `enabled` and `apply_to_future` are not part of a view).
     pub fn new(count: usize, augment: &Augment, seed: u64) -> Result<Self> {
         if count < 2 {
-            return Err(DataError::Input(format!("cache views: {count} views, need at least 2 (view 0 is the frame itself)")));
+            return Err(DataError::Input(format!(
+                "cache views: {count} views, need at least 2 (view 0 is the frame itself)"
+            )));
         }
         Ok(Self { count, augment: Augment { enabled: true, apply_to_future: false, ..augment.clone() }, seed })
     }
@@ -163,9 +165,21 @@ impl FeatureCache {
         ds.root().join("cache").join(format!("{encoder}-{short}"))
     }
 
-    /// Open an existing cache; `StaleCache` when it was built for other weights, another encoder, or another
-    /// dataset version; `File` when missing or incomplete.
-    pub fn open(dir: &Path, ds: &LeRobotDataset, encoder: &str, weights_hash: &str) -> Result<Self> {
+    /// The folder of the cache with `views` (None: [`Self::default_dir`]; else beside it, [`CacheViews::dir`]).
+    pub fn views_dir(ds: &LeRobotDataset, encoder: &str, weights_hash: &str, views: Option<&CacheViews>) -> PathBuf {
+        let base = Self::default_dir(ds, encoder, weights_hash);
+        views.map_or_else(|| base.clone(), |v| v.dir(&base))
+    }
+
+    /// Open an existing cache; `StaleCache` when it was built for other weights, another encoder, another
+    /// dataset version, or other augmented `views` than these; `File` when missing or incomplete.
+    pub fn open(
+        dir: &Path,
+        ds: &LeRobotDataset,
+        encoder: &str,
+        weights_hash: &str,
+        views: Option<&CacheViews>,
+    ) -> Result<Self> {
         let mpath = dir.join("meta.json");
         let text = std::fs::read_to_string(&mpath).map_err(|e| file_err(&mpath, format!("no feature cache: {e}")))?;
         let meta: CacheMeta =
@@ -182,6 +196,13 @@ impl FeatureCache {
                 "built from weights {}, wanted {}",
                 short(&meta.weights_hash),
                 short(weights_hash)
+            )));
+        }
+        if meta.views.as_ref() != views {
+            return Err(stale(format!(
+                "built with {} view(s) of each frame, wanted {} (or other augmentation)",
+                meta.views(),
+                views.map_or(1, |v| v.count)
             )));
         }
         let fp = dataset_fingerprint(ds.root())?;
@@ -221,12 +242,14 @@ impl FeatureCache {
         let mut w = std::io::BufWriter::new(file);
         let per = tokens * dim;
         let count = views.map_or(1, |v| v.count);
+        // Frames a batch: each brings `count` images to the encoder.
+        let per_batch = batch.div_ceil(count).max(1);
         let mut written = 0;
         for ep in 0..ds.num_episodes() {
             let frames = ds.episode_frames(ep, image_key)?;
             let from = ds.episode(ep).from;
-            for (c, frames) in frames.chunks(batch.div_ceil(count).max(1)).enumerate() {
-                let g0 = from + c * batch.div_ceil(count).max(1);
+            for (c, frames) in frames.chunks(per_batch).enumerate() {
+                let g0 = from + c * per_batch;
                 let chunk: Vec<Image> = match views {
                     Some(v) => frames.iter().enumerate().flat_map(|(i, f)| v.images(g0 + i, f)).collect(),
                     None => frames.to_vec(),
@@ -276,7 +299,7 @@ impl FeatureCache {
         let text = serde_json::to_string_pretty(&meta).map_err(|e| file_err(&mpath, e))?;
         std::fs::write(&mtmp, text).map_err(|e| file_err(&mtmp, format!("cannot write: {e}")))?;
         std::fs::rename(&mtmp, &mpath).map_err(|e| file_err(&mpath, format!("cannot write: {e}")))?;
-        Self::open(dir, ds, encoder_name, weights_hash)
+        Self::open(dir, ds, encoder_name, weights_hash, views)
     }
 
     /// Open, or (re)build when missing or stale. Returns the cache and whether it was (re)built.
@@ -293,17 +316,22 @@ impl FeatureCache {
         encoder: &mut dyn FnMut(&[Image]) -> Result<Vec<f32>>,
         progress: Option<&ProgressBar>,
     ) -> Result<(Self, bool)> {
-        match Self::open(dir, ds, encoder_name, weights_hash) {
-            Ok(c) if (c.meta.tokens, c.meta.dim) == shape
-                && c.meta.image_key == image_key
-                && c.meta.views.as_ref() == views =>
-            {
-                Ok((c, false))
-            }
+        match Self::open(dir, ds, encoder_name, weights_hash, views) {
+            Ok(c) if (c.meta.tokens, c.meta.dim) == shape && c.meta.image_key == image_key => Ok((c, false)),
             Ok(_) | Err(DataError::StaleCache { .. }) | Err(DataError::File { .. }) => {
                 tracing::info!("feature cache {}: building", dir.display());
-                let cache =
-                    Self::build(dir, ds, image_key, encoder_name, weights_hash, shape, batch, views, encoder, progress)?;
+                let cache = Self::build(
+                    dir,
+                    ds,
+                    image_key,
+                    encoder_name,
+                    weights_hash,
+                    shape,
+                    batch,
+                    views,
+                    encoder,
+                    progress,
+                )?;
                 Ok((cache, true))
             }
             Err(e) => Err(e),

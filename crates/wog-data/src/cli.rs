@@ -118,8 +118,7 @@ pub fn cache_build(
     encoder: &mut dyn FnMut(&[Image]) -> Result<Vec<f32>>,
 ) -> Result<PathBuf> {
     let ds = LeRobotDataset::open(path)?;
-    let base = FeatureCache::default_dir(&ds, encoder_name, weights_hash);
-    let dir = views.map_or(base.clone(), |v| v.dir(&base));
+    let dir = FeatureCache::views_dir(&ds, encoder_name, weights_hash, views);
     let pb = ProgressBar::new(ds.num_frames() as u64);
     pb.set_style(
         ProgressStyle::with_template("{prefix} [{bar:40}] {pos}/{len} frames {per_sec} eta {eta}")

@@ -183,29 +183,26 @@ fn attach_cache(
     let probs = loader.probs().to_vec();
     let mut sources = Vec::new();
     for s in loader.sources() {
-        let base = wog_data::FeatureCache::default_dir(&s.dataset, encoder, hash);
-        let dir = views.map_or(base.clone(), |v| v.dir(&base));
+        let dir = wog_data::FeatureCache::views_dir(&s.dataset, encoder, hash, views);
         let build = match views {
-            Some(v) => format!(" --views {} (the augmentation of this run's data.loader.augment: --train-config)", v.count),
+            Some(v) => {
+                format!(" --views {} (the augmentation of this run's data.loader.augment: --train-config)", v.count)
+            }
             None => String::new(),
         };
-        let cache = wog_data::FeatureCache::open(&dir, &s.dataset, encoder, hash)
-            .and_then(|c| match c.meta.views.as_ref() == views {
-                true => Ok(c),
-                false => Err(wog_data::DataError::StaleCache {
-                    path: dir.clone(),
-                    reason: "built with other augmented views than this run's data.cache_views / data.loader.augment"
-                        .into(),
-                }),
-            })
-            .map_err(|e| {
-                TrainError::Config(format!(
-                    "{e} — build it first: wog cache build --dataset {} --model <this run's model preset>{build}",
-                    s.dataset.root().display()
-                ))
-            })?;
+        let cache = wog_data::FeatureCache::open(&dir, &s.dataset, encoder, hash, views).map_err(|e| {
+            TrainError::Config(format!(
+                "{e} — build it first: wog cache build --dataset {} --model <this run's model preset>{build}",
+                s.dataset.root().display()
+            ))
+        })?;
         let draw_views = views.is_some();
-        sources.push(wog_data::Source { cache: Some(Arc::new(cache)), cache_current: current, draw_views, ..s.clone() });
+        sources.push(wog_data::Source {
+            cache: Some(Arc::new(cache)),
+            cache_current: current,
+            draw_views,
+            ..s.clone()
+        });
     }
     drop(loader);
     Ok(Loader::new(sources, probs, lc)?)

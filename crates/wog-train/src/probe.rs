@@ -90,7 +90,7 @@ pub fn run(
     let (enc, hash) = policy.frozen.cache_key().ok_or_else(|| {
         TrainError::Config("probe: the model's future branch has no single per-frame frozen encoder to cache".into())
     })?;
-    let cache = FeatureCache::open(&FeatureCache::default_dir(&ds, &enc, &hash), &ds, &enc, &hash)
+    let cache = FeatureCache::open(&FeatureCache::default_dir(&ds, &enc, &hash), &ds, &enc, &hash, None)
         .map_err(|e| TrainError::Config(format!("{e} — build it: wog cache build --dataset {}", dataset.display())))?;
     let env_key = "observation.environment_state";
     let action_key = norm.map(|n| n.action_key.clone()).unwrap_or_else(|| "action".into());

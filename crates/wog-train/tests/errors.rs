@@ -109,7 +109,8 @@ fn an_encoder_set_whose_cached_features_are_missing_fails_with_one_line() {
     // for views nobody built is told the --views command.
     let cur = |extra: &[&str]| {
         let f = dir.join("dino.toml");
-        let mut sets = vec![format!("run.out_dir=\"{}\"", dir.join("run").display()), "model_patch.head.action_dim=4".into()];
+        let mut sets =
+            vec![format!("run.out_dir=\"{}\"", dir.join("run").display()), "model_patch.head.action_dim=4".into()];
         sets.push("data.cache_current_frame=true".into());
         sets.extend(extra.iter().map(|s| s.to_string()));
         wog_train::Trainer::new(wog_train::TrainConfig::load(&f, &sets).unwrap(), false).err().unwrap()

@@ -150,8 +150,18 @@ fn main() -> wog_data::Result<()> {
                 None => PathBuf::from("/tmp/wog-data-bench-cache").join(name),
             };
             let t = Instant::now();
-            let (c, built) =
-                FeatureCache::open_or_build(&dir, &ds, key, "toy", "bench", (16, 64), 64, None, &mut toy_encoder, None)?;
+            let (c, built) = FeatureCache::open_or_build(
+                &dir,
+                &ds,
+                key,
+                "toy",
+                "bench",
+                (16, 64),
+                64,
+                None,
+                &mut toy_encoder,
+                None,
+            )?;
             if built {
                 println!("built feature cache (16x64 f16 per frame) in {:.1}s", t.elapsed().as_secs_f64());
             }

@@ -95,7 +95,7 @@ fn feature_cache_is_used_and_rebuilt_when_stale() {
     assert!(!built, "a valid cache is reused");
     assert_eq!(calls, 16, "the encoder ran once per frame");
     // Other weights: stale.
-    let e = FeatureCache::open(&cdir, &ds, "toy", "other").err().unwrap();
+    let e = FeatureCache::open(&cdir, &ds, "toy", "other", None).err().unwrap();
     assert!(matches!(e, wog_data::DataError::StaleCache { .. }), "{e}");
     // The loader reads cached features for the future frames instead of decoding them.
     let cache = Arc::new(cache);
@@ -131,11 +131,21 @@ fn feature_cache_is_used_and_rebuilt_when_stale() {
     std::fs::remove_dir_all(root.join("meta")).unwrap();
     write(&root, &[10, 6, 3], wog_data::lerobot::ImageStorage::Png);
     let ds2 = LeRobotDataset::open(&root).unwrap();
-    let e = FeatureCache::open(&cdir, &ds2, "toy", "abc123").err().unwrap();
+    let e = FeatureCache::open(&cdir, &ds2, "toy", "abc123", None).err().unwrap();
     assert!(matches!(e, wog_data::DataError::StaleCache { .. }), "{e}");
-    let (c2, built) =
-        FeatureCache::open_or_build(&cdir, &ds2, "observation.image", "toy", "abc123", (2, 3), 4, None, &mut encoder, None)
-            .unwrap();
+    let (c2, built) = FeatureCache::open_or_build(
+        &cdir,
+        &ds2,
+        "observation.image",
+        "toy",
+        "abc123",
+        (2, 3),
+        4,
+        None,
+        &mut encoder,
+        None,
+    )
+    .unwrap();
     assert!(built);
     assert_eq!(c2.meta.frames, 19);
 }
@@ -150,9 +160,19 @@ fn augmented_views_are_cached_and_drawn_for_training_only() {
     write(&root, &[10, 6], wog_data::lerobot::ImageStorage::Png);
     let ds = Arc::new(LeRobotDataset::open(&root).unwrap());
     let base = FeatureCache::default_dir(&ds, "toy", "abc123");
-    let (plain, _) =
-        FeatureCache::open_or_build(&base, &ds, "observation.image", "toy", "abc123", (2, 3), 4, None, &mut encoder, None)
-            .unwrap();
+    let (plain, _) = FeatureCache::open_or_build(
+        &base,
+        &ds,
+        "observation.image",
+        "toy",
+        "abc123",
+        (2, 3),
+        4,
+        None,
+        &mut encoder,
+        None,
+    )
+    .unwrap();
     let views = wog_data::CacheViews::new(4, &wog_data::Augment::default(), 0).unwrap();
     assert!(wog_data::CacheViews::new(1, &wog_data::Augment::default(), 0).is_err());
     let vdir = views.dir(&base);
@@ -163,7 +183,16 @@ fn augmented_views_are_cached_and_drawn_for_training_only() {
         encoder(f)
     };
     let (cache, built) = FeatureCache::open_or_build(
-        &vdir, &ds, "observation.image", "toy", "abc123", (2, 3), 6, Some(&views), &mut enc, None,
+        &vdir,
+        &ds,
+        "observation.image",
+        "toy",
+        "abc123",
+        (2, 3),
+        6,
+        Some(&views),
+        &mut enc,
+        None,
     )
     .unwrap();
     assert!(built);
@@ -192,8 +221,24 @@ fn augmented_views_are_cached_and_drawn_for_training_only() {
     // Another view set lives in a folder of its own; the same views are reused.
     let three = wog_data::CacheViews::new(3, &wog_data::Augment::default(), 0).unwrap();
     assert_ne!(three.dir(&base), vdir);
+    assert_eq!(FeatureCache::views_dir(&ds, "toy", "abc123", Some(&views)), vdir);
+    assert_eq!(FeatureCache::views_dir(&ds, "toy", "abc123", None), base);
+    // Opened as one view or as other views, the cache is stale.
+    for other in [None, Some(&three)] {
+        let e = FeatureCache::open(&vdir, &ds, "toy", "abc123", other).err().unwrap();
+        assert!(matches!(e, wog_data::DataError::StaleCache { .. }), "{e}");
+    }
     let (_, built) = FeatureCache::open_or_build(
-        &vdir, &ds, "observation.image", "toy", "abc123", (2, 3), 6, Some(&views), &mut encoder, None,
+        &vdir,
+        &ds,
+        "observation.image",
+        "toy",
+        "abc123",
+        (2, 3),
+        6,
+        Some(&views),
+        &mut encoder,
+        None,
     )
     .unwrap();
     assert!(!built, "the same views are reused");
