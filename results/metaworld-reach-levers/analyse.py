@@ -1,6 +1,6 @@
 """Reach alone, 20 demos, 3000 steps (issue 12, fifteenth session): what moves held-out reach — augmented views of the
-cached frames, the conditions in the DiT's adaLN, weight decay, every patch token into the LM, and the same head given
-the true state — paired on the
+cached frames, the conditions in the DiT's adaLN, weight decay, every patch token into the LM, a trained keypoint tower (sixteenth and
+seventeenth sessions), and the same head given the true state — paired on the
 40 held-out layouts of `../metaworld-reach-resolution/` (MT1 seed 1, layouts 0-39):
 `.venvs/sim/bin/python results/metaworld-reach-levers/analyse.py`.
 Each row: successes with a Wilson 95 % interval, and the paired difference to the seed-0 default run (bootstrap over
@@ -24,6 +24,12 @@ ROWS = [
     ("all 81 patch tokens into the LM (`vision_pool = 9`), seed 0", HERE / "pool9-s0.json"),
     ("all 81 patch tokens into the LM, seed 1", HERE / "pool9-s1.json"),
     ("all 81 patch tokens into the LM, seed 2", HERE / "pool9-s2.json"),
+    ("keypoint tower (`vlm.keypoints = {}`), seed 0", HERE / "kp-s0.json"),
+    ("keypoint tower, seed 1", HERE / "kp-s1.json"),
+    ("keypoint tower + pixel augmentation (crop 0.9 + colour jitter), seed 0", HERE / "kpaug-s0.json"),
+    ("keypoint tower + pixel augmentation, seed 1", HERE / "kpaug-s1.json"),
+    ("keypoint tower, its tokens also added to z (`to_z`), seed 0", HERE / "kpz-s0.json"),
+    ("keypoint tower added to z, seed 1", HERE / "kpz-s1.json"),
     ("head given the true 39-D state instead of z, seed 0", HERE / "oracle-s0.json"),
     ("… and the state in every block's adaLN, seed 0", HERE / "oracle-adaln-s0.json"),
     ("scripted expert", HERE.parent / "metaworld-reach-resolution/expert.json"),
@@ -48,3 +54,6 @@ if __name__ == "__main__":
     print("|---|---|---|")
     base = [HERE.parent / "metaworld-reach-resolution/r128.json", HERE / "base-s1.json", HERE / "base-s2.json"]
     matched_seeds("all 81 patch tokens into the LM", [HERE / f"pool9-s{s}.json" for s in range(3)], base)
+    for name, label in [("kp", "keypoint tower"), ("kpaug", "keypoint tower + pixel augmentation"),
+                        ("kpz", "keypoint tower added to z")]:
+        matched_seeds(label, [HERE / f"{name}-s{s}.json" for s in range(3)], base)

@@ -26,6 +26,7 @@ pub fn run(model: &Path, json: bool) -> Result<()> {
             ("vlm.projector".to_string(), c.projector),
             ("vlm.language_model".to_string(), c.lm),
             ("vlm.cognition_token".to_string(), c.cognition),
+            ("vlm.keypoint_tower".to_string(), c.keypoints),
             ("future (projections + Q-Former)".to_string(), c.future),
             ("head (DiT)".to_string(), c.head),
             ("predictor".to_string(), c.predictor),

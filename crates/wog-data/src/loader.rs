@@ -42,6 +42,9 @@ pub struct Source {
     /// them drawn at random (training on augmented views); false: view 0, the frame as recorded (held-out
     /// evaluation). Future frames are always view 0.
     pub draw_views: bool,
+    /// With `cache_current`: decode the current frame as well (`Batch::images` beside `image_features`), for
+    /// a VLM with a keypoint tower (`vlm.keypoints`), which is trained on the pixels.
+    pub current_pixels: bool,
     /// [episodes] sampling weight of each episode's frames relative to the others' (None: every frame alike).
     pub episode_weights: Option<Arc<Vec<f64>>>,
 }
@@ -146,7 +149,7 @@ pub struct Batch {
     /// (tokens, feat_dim) of `future_features`
     pub feature_shape: (usize, usize),
     /// [B, tokens, feat_dim] f32: cached features of the current frame (empty unless every source has
-    /// `cache_current`; `images` is then empty and height/width are 0)
+    /// `cache_current`; `images` is then empty and height/width are 0, unless `current_pixels`)
     pub image_features: Vec<f32>,
     /// [B, F]
     pub future_clamped: Vec<bool>,
@@ -198,7 +201,7 @@ impl Shared {
             let t = g - ds.episode(ep).from;
             let mut spec = src.spec.clone();
             spec.decode_future = src.cache.is_none();
-            spec.decode_current = !(src.cache_current && src.cache.is_some());
+            spec.decode_current = !(src.cache_current && src.cache.is_some()) || src.current_pixels;
             let mut s = build_sample(ds, &src.name, ep, t, &spec, src.stats.as_ref(), &src.transform, src.has_actions)?;
             if let (false, Some(dim)) = (s.has_actions, self.action_dim) {
                 s.actions = vec![0.0; spec.horizon * dim];
@@ -266,7 +269,7 @@ impl Shared {
                         return Err(input_err(format!("{}: cached features differ in shape across sources", src.name)));
                     }
                     let from = ds.episode(ep).from;
-                    if !spec.decode_current {
+                    if src.cache_current {
                         let v = if src.draw_views && c.meta.views() > 1 { rng.gen_range(0..c.meta.views()) } else { 0 };
                         c.extend_view(from + t, v, &mut o.image_features);
                     }
@@ -402,6 +405,7 @@ impl Loader {
                 frames: None,
                 cache_current: false,
                 draw_views: false,
+                current_pixels: false,
                 episode_weights,
             });
         }

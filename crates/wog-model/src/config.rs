@@ -40,6 +40,48 @@ pub struct VlmConfig {
     /// Cached features are the tower's full grid and are pooled the same way. None keeps every token.
     #[serde(default)]
     pub vision_pool: Option<i64>,
+    /// A small CNN trained with the policy on the current frame's pixels, read out as spatial-softmax
+    /// keypoints ([`crate::keypoints`]); its tokens follow the image tokens in the LM's prompt. None (the
+    /// paper's VLM): the pretrained towers alone.
+    #[serde(default)]
+    pub keypoints: Option<KeypointConfig>,
+}
+
+/// The keypoint tower: convolutions (ReLU between them) → a 1×1 convolution to `keypoints` maps → spatial
+/// softmax → each map's expected (x, y) → fc1 → GELU → fc2 → `tokens` LM tokens.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct KeypointConfig {
+    /// Output channels of each convolution.
+    pub channels: Vec<i64>,
+    /// Kernel size of each convolution (padding keeps the grid: kernel / 2).
+    pub kernels: Vec<i64>,
+    /// Stride of each convolution.
+    pub strides: Vec<i64>,
+    /// Keypoint maps (each gives an x and a y).
+    pub keypoints: i64,
+    /// Width of the MLP from the 2·keypoints coordinates to the tokens.
+    pub hidden: i64,
+    /// LM tokens the keypoints become.
+    pub tokens: i64,
+    /// Also add the tokens' mean to z, a skip past the LM: the DiT then reads the keypoints the way it reads a
+    /// state input, and the flow loss reaches the tower without crossing the LM.
+    pub to_z: bool,
+}
+
+impl Default for KeypointConfig {
+    fn default() -> Self {
+        // 128 px → 64 → 32: a 32×32 grid, ~50 MFLOP a frame forward (counted: the 3×3 convolutions at 32×32 dominate).
+        Self {
+            channels: vec![16, 32, 32],
+            kernels: vec![5, 3, 3],
+            strides: vec![2, 2, 1],
+            keypoints: 32,
+            hidden: 128,
+            tokens: 1,
+            to_z: false,
+        }
+    }
 }
 
 pub(crate) fn default_prompt() -> String {

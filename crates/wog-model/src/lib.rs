@@ -3,6 +3,7 @@
 //! - [`vlm`]: Prismatic VLM backbone → z (cognition token) and the last hidden states;
 //! - [`encoders`]: the encoder registry, the frozen vision foundation models of the future branch, and the VLM's assembly;
 //! - [`future`]: the future encoder — projections + Q-Former → O^c (stage I);
+//! - [`keypoints`]: an optional trainable CNN over the pixels, read out as spatial-softmax keypoints (beside the towers);
 //! - [`head`]: the DiT action head, rectified flow (τ = 0 noise → τ = 1 actions);
 //! - [`predictor`]: the condition predictor of stage II, 1 − cos toward O^c;
 //! - [`losses`]: the objectives (L_I, L_II, vanilla, ablations) and which parameters train under each;
@@ -12,6 +13,7 @@ pub mod config;
 pub mod encoders;
 pub mod future;
 pub mod head;
+pub mod keypoints;
 pub mod losses;
 pub mod policy;
 pub mod predictor;

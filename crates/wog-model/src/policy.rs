@@ -115,6 +115,10 @@ impl Policy {
             Some(f) => {
                 let (p, d) = (self.vlm.num_image_tokens(), self.vlm.vision_dim());
                 wog_nn::check_shape("batch.vision_features", f, &[b, p, d]).map_err(input)?;
+                if self.vlm.keypoints.is_some() {
+                    wog_nn::check_shape("batch.images (vlm.keypoints reads them)", &batch.images, &[b, 3, s, s])
+                        .map_err(input)?;
+                }
                 if !bool::try_from(f.isfinite().all()).unwrap_or(false) {
                     return Err(PolicyError::Input("batch.vision_features: contains NaN or infinite values".into()));
                 }
@@ -215,7 +219,10 @@ impl Policy {
     fn vlm_forward(&self, batch: &PolicyBatch) -> Result<crate::vlm::VlmOutput> {
         let k = self.cfg.predictor.last_k;
         match &batch.vision_features {
-            Some(f) => self.vlm.forward_features(&f.to_device(self.device()), &batch.instructions, k),
+            Some(f) => {
+                let pixels = self.vlm.keypoints.as_ref().map(|_| batch.images.to_device(self.device()));
+                self.vlm.forward_features(&f.to_device(self.device()), pixels.as_ref(), &batch.instructions, k)
+            }
             None => self.vlm.forward(&batch.images, &batch.instructions, k),
         }
     }
@@ -418,6 +425,8 @@ pub struct ParamCount {
     /// The LM head a causal-LM checkpoint carries (not used by the policy).
     pub lm_head: u64,
     pub cognition: u64,
+    /// The keypoint tower (`vlm.keypoints`; 0 without one).
+    pub keypoints: u64,
     pub future: u64,
     pub head: u64,
     pub predictor: u64,
@@ -426,9 +435,9 @@ pub struct ParamCount {
 }
 
 impl ParamCount {
-    /// What the policy's VLM allocates: towers + projector + LM body + cognition token.
+    /// What the policy's VLM allocates: towers + projector + LM body + cognition token + keypoint tower.
     pub fn vlm(&self) -> u64 {
-        self.vision.iter().sum::<u64>() + self.projector + self.lm + self.cognition
+        self.vision.iter().sum::<u64>() + self.projector + self.lm + self.cognition + self.keypoints
     }
     /// An OpenVLA-style checkpoint of this VLM: towers + projector + LM with its head.
     pub fn openvla_checkpoint(&self) -> u64 {
@@ -478,6 +487,7 @@ pub fn count_params(cfg: &PolicyConfig) -> Result<ParamCount> {
         lm: lm_cfg.num_params_model(),
         lm_head: lm_cfg.num_params() - lm_cfg.num_params_model(),
         cognition: d as u64,
+        keypoints: cfg.vlm.keypoints.as_ref().map_or(0, |k| crate::keypoints::KeypointTower::num_params(k, d)),
         future: FutureEncoder::num_params(&cfg.future, &dims),
         head: DitHead::num_params(
             &cfg.head,

@@ -9,6 +9,7 @@
 //! `vision_backbone.fused_featurizer.*`, `projector.fc1/fc2/fc3`, `language_model.model.*`), under `vlm.`.
 
 use crate::config::{ProjectorKind, VlmConfig};
+use crate::keypoints::KeypointTower;
 use crate::{PolicyError, Result};
 use wog_lm::{LlamaConfig, LlamaModel};
 use wog_nn::layers::{Linear, INIT_STD};
@@ -135,6 +136,8 @@ pub struct Vlm {
     /// [1, 1, lm_dim]
     cognition_token: Tensor,
     pub tokenizer: TextTokenizer,
+    /// The trainable keypoint tower over the pixels (`vlm.keypoints`), when configured.
+    pub keypoints: Option<KeypointTower>,
 }
 
 impl std::fmt::Debug for Vlm {
@@ -161,7 +164,12 @@ impl Vlm {
                 lm_cfg.vocab_size
             )));
         }
+        let keypoints = match &cfg.keypoints {
+            Some(k) => Some(KeypointTower::new(&vs / "keypoint_tower", k, d)?),
+            None => None,
+        };
         Ok(Self {
+            keypoints,
             cfg: cfg.clone(),
             projector: Projector::new(&vs / "projector", cfg.projector, vision_dim, d),
             lm: LlamaModel::new(&vs / "language_model" / "model", &lm_cfg),
@@ -217,12 +225,19 @@ impl Vlm {
 
     /// images [b, 3, H, W] in [0, 1], one instruction per image -> z and the last-k hidden states.
     pub fn forward(&self, images: &Tensor, instructions: &[String], last_k: i64) -> Result<VlmOutput> {
-        self.forward_features(&self.vision_features(images)?, instructions, last_k)
+        self.forward_features(&self.vision_features(images)?, Some(images), instructions, last_k)
     }
 
     /// The same from the towers' patch features (e.g. a frozen tower's, read from the feature cache):
-    /// features [b, p, Σ dim] -> z and the last-k hidden states.
-    pub fn forward_features(&self, features: &Tensor, instructions: &[String], last_k: i64) -> Result<VlmOutput> {
+    /// features [b, p, Σ dim] -> z and the last-k hidden states. `pixels` [b, 3, H, W] in [0, 1]: the
+    /// frames themselves, which the keypoint tower reads (needed exactly when `vlm.keypoints` is set).
+    pub fn forward_features(
+        &self,
+        features: &Tensor,
+        pixels: Option<&Tensor>,
+        instructions: &[String],
+        last_k: i64,
+    ) -> Result<VlmOutput> {
         let b = features.size()[0];
         if instructions.len() as i64 != b {
             return Err(PolicyError::Input(format!(
@@ -236,10 +251,26 @@ impl Vlm {
         };
         let img = self.projector.forward(&features);
         let p = img.size()[1];
+        // The keypoint tokens follow the image tokens; `image` below stays the towers' positions.
+        let keypoints = match (&self.keypoints, pixels) {
+            (None, _) => None,
+            (Some(k), Some(x)) if x.size().len() == 4 && x.size()[0] == b && x.size()[2] > 0 => {
+                Some(k.forward(&x.to_kind(img.kind())))
+            }
+            (Some(_), _) => {
+                return Err(PolicyError::Input(format!(
+                    "vlm.keypoints reads the current frames' pixels: expected [{b}, 3, H, W] images beside the features"
+                )))
+            }
+        };
+        let img = match &keypoints {
+            Some(k) => Tensor::cat(&[&img, k], 1),
+            None => img,
+        };
         let device = img.device();
         let ids: Vec<Vec<i64>> = instructions.iter().map(|s| self.prompt_ids(s)).collect::<Result<_>>()?;
         let max_len = ids.iter().map(|v| v.len()).max().unwrap_or(0) as i64;
-        let total = p + max_len + 1;
+        let total = img.size()[1] + max_len + 1;
         let d = self.lm_cfg.hidden_size;
         let cog = self.cognition_token.to_kind(img.kind());
         let mut seqs = Vec::with_capacity(b as usize);
@@ -266,15 +297,13 @@ impl Vlm {
         let mask = Tensor::from_slice(&mask).view([b, total]).to_device(device);
         let out = self.lm.forward_embeds(&embeds, Some(&mask));
         let h = out.last_hidden_state;
-        let z = h.select(1, total - 1);
+        let mut z = h.select(1, total - 1);
+        if let (Some(k), true) = (&keypoints, self.cfg.keypoints.as_ref().is_some_and(|c| c.to_z)) {
+            z = z + k.mean_dim(1, false, k.kind());
+        }
         let tail = h.narrow(1, total - last_k, last_k);
         let rows = Tensor::from_slice(&image_rows).to_device(device);
         let image = h.reshape([b * total, d]).index_select(0, &rows).view([b, p, d]);
         Ok(VlmOutput { z, tail, image })
-    }
-
-    /// Analytic parameter count of the projector + LM + cognition token (towers report their own).
-    pub fn num_params_without_vision(cfg: &VlmConfig, vision_dim: i64, lm: &LlamaConfig) -> u64 {
-        Projector::num_params(cfg.projector, vision_dim, lm.hidden_size) + lm.num_params_model() + lm.hidden_size as u64
     }
 }

@@ -25,10 +25,10 @@ fn pooled_tokens_shorten_the_prompt_and_cached_features_give_the_same_z() {
     assert_eq!(feats.size()[1], grid, "the tower still gives its full grid (what the cache stores)");
     let instr = vec!["open the drawer".to_string(), "press a button".to_string()];
     let a = p.vlm.forward(&img, &instr, 4).unwrap().z;
-    let b = p.vlm.forward_features(&feats, &instr, 4).unwrap().z;
+    let b = p.vlm.forward_features(&feats, None, &instr, 4).unwrap().z;
     assert!(max_diff(&a, &b) < 1e-6, "live frame and cached features pool the same way");
     let pooled = wog_nn::layers::pool_token_grid(&feats, 2).unwrap();
-    let c = p.vlm.forward_features(&pooled, &instr, 4).unwrap().z;
+    let c = p.vlm.forward_features(&pooled, None, &instr, 4).unwrap().z;
     assert!(max_diff(&a, &c) < 1e-6, "pre-pooled features pass through unchanged");
 }
 
@@ -92,4 +92,55 @@ fn repeated_flow_draws_average_more_noise_samples_per_vlm_forward() {
     };
     let (one, eight) = (spread(1), spread(8));
     assert!(eight < 0.7 * one, "8 draws per sample: spread {eight:.4} vs {one:.4} with one draw");
+}
+
+#[test]
+fn a_keypoint_tower_reads_the_pixels_beside_the_towers_features() {
+    let mut cfg = tiny();
+    cfg.vlm.keypoints = Some(wog_model::config::KeypointConfig {
+        channels: vec![4, 8],
+        kernels: vec![3, 3],
+        strides: vec![2, 1],
+        keypoints: 4,
+        hidden: 16,
+        tokens: 2,
+        to_z: false,
+    });
+    let p = Policy::new(&cfg, Device::Cpu, 0).unwrap();
+    let counted = wog_model::policy::count_params(&cfg).unwrap().vlm();
+    assert_eq!(counted, wog_nn::params::count_where(&p.vs, |n| n.starts_with("vlm.")), "`wog params` counts the tower");
+    let img = p.prepare_images(&images(2, cfg.vlm.image_size)).unwrap();
+    let feats = p.vlm.vision_features(&img).unwrap();
+    let instr = vec!["open the drawer".to_string(), "press a button".to_string()];
+    let live = p.vlm.forward(&img, &instr, 4).unwrap().z;
+    let cached = p.vlm.forward_features(&feats, Some(&img), &instr, 4).unwrap().z;
+    assert!(max_diff(&live, &cached) < 1e-6, "a live frame and its cached features + pixels give the same z");
+    // The same tower features with other pixels: z changes, so the tower is read.
+    let other = p.vlm.forward_features(&feats, Some(&img.flip([3])), &instr, 4).unwrap().z;
+    assert!(max_diff(&live, &other) > 1e-5, "the pixels reach z");
+    let e = p.vlm.forward_features(&feats, None, &instr, 4).unwrap_err().to_string();
+    assert!(e.contains("vlm.keypoints") && e.contains("pixels"), "{e}");
+    // `to_z`: the same weights (same seed, no new parameters), and z gains the tokens' mean past the LM.
+    let mut skip = cfg.clone();
+    skip.vlm.keypoints.as_mut().unwrap().to_z = true;
+    let q = Policy::new(&skip, Device::Cpu, 0).unwrap();
+    let tokens = q.vlm.keypoints.as_ref().unwrap().forward(&img);
+    let with_skip = q.vlm.forward_features(&feats, Some(&img), &instr, 4).unwrap().z;
+    let expected = &live + tokens.mean_dim(1, false, Kind::Float);
+    assert!(max_diff(&with_skip, &expected) < 1e-5, "to_z adds the tower's tokens to z");
+    // Trained with the frozen tower's features cached: the flow loss reaches every weight of the keypoint tower.
+    let obj = Objective::vanilla();
+    p.apply_objective(&obj);
+    wake_head(&p);
+    let mut b = batch(&cfg, 2);
+    b.vision_features = Some(feats.detach());
+    b.future = None;
+    p.loss(&b, &obj).unwrap().total.backward();
+    let grads: Vec<(String, f64)> = wog_nn::io::named_variables(&p.vs)
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("vlm.keypoint_tower."))
+        .map(|(n, v)| (n, f64::try_from(v.grad().abs().sum(Kind::Double)).unwrap()))
+        .collect();
+    assert_eq!(grads.len(), 10);
+    assert!(grads.iter().all(|(_, g)| *g > 0.0), "{grads:?}");
 }

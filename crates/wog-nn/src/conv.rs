@@ -23,7 +23,22 @@ impl Conv2d {
         padding: [i64; 2],
         bias: bool,
     ) -> Self {
-        let weight = vs.var("weight", &[out_ch, in_ch, kernel[0], kernel[1]], normal_init());
+        Self::with_init(vs, in_ch, out_ch, kernel, stride, padding, bias, normal_init())
+    }
+
+    /// The same with the weight drawn from `init` (e.g. He-normal for a ReLU network trained from scratch).
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_init(
+        vs: Path,
+        in_ch: i64,
+        out_ch: i64,
+        kernel: [i64; 2],
+        stride: [i64; 2],
+        padding: [i64; 2],
+        bias: bool,
+        init: Init,
+    ) -> Self {
+        let weight = vs.var("weight", &[out_ch, in_ch, kernel[0], kernel[1]], init);
         let bias = bias.then(|| vs.var("bias", &[out_ch], Init::Const(0.0)));
         Self { weight, bias, stride, padding }
     }

@@ -119,7 +119,8 @@ pub fn chunk_breakdown(policy: Policy, reps: usize, kind: Kind) -> Result<Vec<(S
                 let feats = policy.vlm.vision_features(&images)?;
                 mark(&mut lap);
                 let last_k = cfg.predictor.last_k;
-                let out = policy.vlm.forward_features(&feats, std::slice::from_ref(&instruction), last_k)?;
+                let out =
+                    policy.vlm.forward_features(&feats, Some(&images), std::slice::from_ref(&instruction), last_k)?;
                 mark(&mut lap);
                 let cond = policy.conditions(&out, None, None);
                 mark(&mut lap);

@@ -31,7 +31,8 @@ pub struct LerobotConfig {
     /// With `feature_cache`: also read the current frame's features from the cache instead of decoding
     /// it, for a VLM whose single vision tower is the cached encoder, frozen (checked before the first
     /// step). Inference still encodes the live frame with the tower. Image augmentation then needs
-    /// `cache_views`.
+    /// `cache_views`, except for a model with a keypoint tower (`vlm.keypoints`): `loader.augment` then
+    /// augments the pixels that tower reads, and the cached features are of the frame as recorded.
     #[serde(default)]
     pub cache_current_frame: bool,
     /// With `cache_current_frame` and `loader.augment` on: the cache holds this many views of every frame (the
@@ -48,6 +49,10 @@ pub struct LerobotConfig {
     /// weigh 1). A mixture gives them per entry (`[[datasets]] task_weights`).
     #[serde(default)]
     pub task_weights: std::collections::BTreeMap<String, f64>,
+    /// Set by the trainer, not in TOML: the model has a keypoint tower (`vlm.keypoints`), so the current
+    /// frame is decoded beside its cached features.
+    #[serde(skip)]
+    pub current_pixels: bool,
 }
 
 pub struct LerobotSource {
@@ -106,7 +111,15 @@ impl LerobotSource {
                         .into(),
                 )
             })?;
-            loader = attach_cache(loader, enc, hash, cfg.cache_current_frame, views.as_ref(), lc.clone())?;
+            loader = attach_cache(
+                loader,
+                enc,
+                hash,
+                cfg.cache_current_frame,
+                cfg.current_pixels,
+                views.as_ref(),
+                lc.clone(),
+            )?;
         }
         let mut held = None;
         if cfg.held_out_every > 0 {
@@ -151,7 +164,8 @@ fn dataset_name(p: &std::path::Path) -> String {
 fn cache_views(cfg: &LerobotConfig) -> Result<Option<wog_data::CacheViews>> {
     let aug = &cfg.loader.augment;
     match (cfg.cache_current_frame, aug.enabled, cfg.cache_views > 1) {
-        (_, _, false) if cfg.cache_current_frame && aug.enabled => Err(TrainError::Config(
+        // A keypoint tower reads the decoded pixels, which the loader augments; the cached features stay as recorded.
+        (_, _, false) if cfg.cache_current_frame && aug.enabled && !cfg.current_pixels => Err(TrainError::Config(
             "data.cache_current_frame reads precomputed features: turn off data.loader.augment, or cache augmented \
              views of every frame (data.cache_views = N, built by `wog cache build --views N`)"
                 .into(),
@@ -177,6 +191,7 @@ fn attach_cache(
     encoder: &str,
     hash: &str,
     current: bool,
+    current_pixels: bool,
     views: Option<&wog_data::CacheViews>,
     lc: LoaderConfig,
 ) -> Result<Loader> {
@@ -200,6 +215,7 @@ fn attach_cache(
         sources.push(wog_data::Source {
             cache: Some(Arc::new(cache)),
             cache_current: current,
+            current_pixels,
             draw_views,
             ..s.clone()
         });

@@ -74,6 +74,9 @@ struct Frames {
     mask: Vec<f32>,
     /// [n, state_dim] normalised state inputs (a policy with `head.state_dim`).
     state: Vec<f32>,
+    /// [n, H, W, 3] the frames themselves (a policy with a keypoint tower, which reads pixels).
+    pixels: Vec<u8>,
+    frame_hw: (usize, usize),
 }
 
 /// Runs both diagnostics. `norm`: the checkpoint's action normalisation (needed for the action error);
@@ -103,7 +106,10 @@ pub fn run(
         chunks: vec![],
         mask: vec![],
         state: vec![],
+        pixels: vec![],
+        frame_hw: (0, 0),
     };
+    let image_key = policy.vlm.keypoints.as_ref().map(|_| wog_data::SampleSpec::default().image_key);
     let state_key = match (policy.cfg.head.state_dim, norm.and_then(|n| n.state.as_ref())) {
         (None, _) => None,
         (Some(_), Some(s)) => Some(s.key.clone()),
@@ -124,6 +130,11 @@ pub fn run(
         for t in (0..meta.length).step_by(every.max(1)) {
             fr.episode.push(ep);
             cache.extend_frame(meta.from + t, &mut fr.features);
+            if let Some(k) = &image_key {
+                let im = ds.frame(ep, t, k)?;
+                fr.frame_hw = (im.height, im.width);
+                fr.pixels.extend_from_slice(&im.data);
+            }
             fr.instructions.push(ds.instruction(ep, t)?.to_string());
             fr.env.extend_from_slice(&env[t * env_dim..(t + 1) * env_dim]);
             let (c, m) = wog_data::sample::action_chunk(acts, adim, t, horizon);
@@ -158,7 +169,15 @@ pub fn run(
         let len = 64.min(n - start);
         let f = feats.narrow(0, start as i64, len as i64).to_device(device);
         let instr = &fr.instructions[start..start + len];
-        let out = policy.vlm.forward_features(&f, instr, policy.cfg.predictor.last_k)?;
+        let pixels = match image_key {
+            Some(_) => {
+                let (h, w) = (fr.frame_hw.0 as i64, fr.frame_hw.1 as i64);
+                let px = &fr.pixels[start * (h * w * 3) as usize..(start + len) * (h * w * 3) as usize];
+                Some(policy.prepare_images(&Tensor::from_slice(px).view([len as i64, h, w, 3]))?)
+            }
+            None => None,
+        };
+        let out = policy.vlm.forward_features(&f, pixels.as_ref(), instr, policy.cfg.predictor.last_k)?;
         if norm.is_some() {
             let state = policy.cfg.head.state_dim.map(|d| {
                 Tensor::from_slice(&fr.state[start * d as usize..(start + len) * d as usize])

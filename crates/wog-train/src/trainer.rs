@@ -87,8 +87,11 @@ impl Trainer {
         let key = policy.frozen.cache_key();
         // A source's batch is the global micro-batch; each rank takes its shard of it (`next_shard`).
         let global = cfg.batch.size * dp.world();
-        let mut source =
-            open_source(&cfg.data, cfg.run.seed, global, key.as_ref().map(|(a, b)| (a.as_str(), b.as_str())))?;
+        let mut data = cfg.data.clone();
+        if let crate::data::DataConfig::Lerobot(c) = &mut data {
+            c.current_pixels = model_cfg.vlm.keypoints.is_some();
+        }
+        let mut source = open_source(&data, cfg.run.seed, global, key.as_ref().map(|(a, b)| (a.as_str(), b.as_str())))?;
         let probe = source.next_shard(cfg.batch.size, dp.rank(), dp.world())?;
         check_fits(&probe, &model_cfg)?;
         if probe.image_features.is_some() {

@@ -124,16 +124,3 @@ fn an_encoder_set_whose_cached_features_are_missing_fails_with_one_line() {
     assert!(!dir.join("run").exists(), "nothing was written before failing");
     let _ = std::fs::remove_dir_all(&dir);
 }
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let t = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &t);
-        } else {
-            std::fs::copy(e.path(), &t).unwrap();
-        }
-    }
-}

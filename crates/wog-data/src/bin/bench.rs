@@ -181,6 +181,7 @@ fn main() -> wog_data::Result<()> {
             frames: None,
             cache_current: false,
             draw_views: false,
+            current_pixels: false,
             episode_weights: None,
         };
         let cfg = LoaderConfig { batch_size: bs, workers, prefetch: 4, seed: 0, ..Default::default() };

@@ -20,6 +20,7 @@ fn source(ds: Arc<LeRobotDataset>, cache: Option<Arc<FeatureCache>>) -> Source {
         frames: None,
         cache_current: false,
         draw_views: false,
+        current_pixels: false,
         episode_weights: None,
     }
 }
@@ -124,6 +125,14 @@ fn feature_cache_is_used_and_rebuilt_when_stale() {
         assert!((a - w).abs() <= w.abs() * 1e-3 + 1e-3, "current-frame feature {a} vs {w}");
     }
     drop(lc);
+    // With `current_pixels` (a keypoint tower trains on them) the same batch carries frame t's pixels too.
+    let cfg = LoaderConfig { batch_size: 3, workers: 1, seed: 1, ..Default::default() };
+    let px = Source { cache_current: true, current_pixels: true, ..source(ds.clone(), Some(cache.clone())) };
+    let bp = Loader::new(vec![px], vec![1.0], cfg).unwrap().next_batch().unwrap();
+    assert_eq!((bp.image_features.len(), bp.positions.clone()), (bc.image_features.len(), bc.positions.clone()));
+    let frame = bp.images.len() / 3;
+    let (ep, t) = bp.positions[1];
+    assert_eq!(&bp.images[frame..2 * frame], &picture(ep, t).data[..], "the pixels are frame t's");
     // Another dataset version (one more episode written over it): stale, then rebuilt.
     drop(l);
     drop(cache);

@@ -186,6 +186,7 @@ pub fn openvla_vlm_config(path: &std::path::Path) -> Result<VlmConfig> {
         prompt: crate::config::default_prompt(),
         max_text_tokens: crate::config::default_max_text(),
         vision_pool: None,
+        keypoints: None,
     })
 }
 
