@@ -30,6 +30,8 @@ ROWS = [
     ("keypoint tower + pixel augmentation, seed 1", HERE / "kpaug-s1.json"),
     ("keypoint tower, its tokens also added to z (`to_z`), seed 0", HERE / "kpz-s0.json"),
     ("keypoint tower added to z, seed 1", HERE / "kpz-s1.json"),
+    ("WoG (stage I 1500 + stage II 1500 steps), seed 0", HERE / "wog-s0.json"),
+    ("WoG with the keypoint tower, seed 0", HERE / "wogkp-s0.json"),
     ("head given the true 39-D state instead of z, seed 0", HERE / "oracle-s0.json"),
     ("… and the state in every block's adaLN, seed 0", HERE / "oracle-adaln-s0.json"),
     ("scripted expert", HERE.parent / "metaworld-reach-resolution/expert.json"),
