@@ -30,6 +30,7 @@ pub fn run(model: &Path, json: bool) -> Result<()> {
             ("future (projections + Q-Former)".to_string(), c.future),
             ("head (DiT)".to_string(), c.head),
             ("predictor".to_string(), c.predictor),
+            ("state_decoder (training only)".to_string(), c.state_decoder),
             ("= trainable policy".to_string(), c.trainable()),
             ("frozen future encoders".to_string(), c.frozen),
             ("OpenVLA-style VLM checkpoint (with LM head)".to_string(), c.openvla_checkpoint()),

@@ -3,7 +3,8 @@
 //! Six panels, each with a title, labelled axes with tick values, and a legend naming every curve (one colour per
 //! run; solid and dashed lines tell two quantities of one run apart):
 //!
-//! 1. training loss (log y): `flow` (velocity MSE, solid) and `condition` (1 − cos, dashed);
+//! 1. training loss (log y): `flow` (velocity MSE, solid), `condition` (1 − cos, dashed) and `state` (the state
+//!    decoder's MSE, solid with dots);
 //! 2. held-out flow loss (log y): eval `flow_from_z` (solid) and `flow_with_future` (dashed, stage I's bound);
 //! 3. held-out condition cosine (linear y in [−1, 1]): eval `condition_cos_mean`;
 //! 4. learning rate (linear y); 5. gradient norm (log y); 6. throughput (samples/s, linear y).
@@ -238,6 +239,7 @@ fn panels<'a>(runs: &'a [Run]) -> Vec<Panel<'a>> {
         let line = |what: &str, points, dashed, dots| Line { name: name(r, what), points, color, dashed, dots };
         p[0].lines.push(line("flow (velocity MSE)", &c.flow, false, false));
         p[0].lines.push(line("condition (1 − cos)", &c.condition, true, false));
+        p[0].lines.push(line("state decoder (MSE)", &c.state, false, true));
         p[1].lines.push(line("from z", &c.eval_flow, false, true));
         p[1].lines.push(line("with the true O^c", &c.eval_future, true, true));
         p[2].lines.push(line("predicted vs true O^c", &c.eval_cos, false, true));
@@ -255,10 +257,7 @@ fn panels<'a>(runs: &'a [Run]) -> Vec<Panel<'a>> {
 fn step_range(runs: &[Run]) -> (f64, f64) {
     let (lo, hi) = runs
         .iter()
-        .flat_map(|r| {
-            let c = &r.curves;
-            [&c.flow, &c.condition, &c.lr, &c.grad_norm, &c.samples_per_s, &c.eval_flow, &c.eval_future, &c.eval_cos]
-        })
+        .flat_map(|r| r.curves.all())
         .flat_map(|s| s.iter().map(|p| p.0))
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)));
     if hi > lo {

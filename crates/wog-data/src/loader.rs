@@ -156,6 +156,9 @@ pub struct Batch {
     /// [B, state_dim] normalised state inputs (empty unless the sample spec names a `state_key`)
     pub state: Vec<f32>,
     pub state_dim: usize,
+    /// [B, state_target_dim] normalised state targets (empty unless the spec names a `state_target_key`)
+    pub state_target: Vec<f32>,
+    pub state_target_dim: usize,
     /// [B] index of the source dataset
     pub dataset_ids: Vec<usize>,
     /// [B] (episode, t)
@@ -234,6 +237,8 @@ impl Shared {
                 future_clamped: Vec::new(),
                 state: Vec::new(),
                 state_dim: s.state.len(),
+                state_target: Vec::new(),
+                state_target_dim: s.state_target.len(),
                 dataset_ids: Vec::new(),
                 positions: Vec::new(),
             });
@@ -257,7 +262,16 @@ impl Shared {
                     o.state_dim
                 )));
             }
+            if s.state_target.len() != o.state_target_dim {
+                return Err(input_err(format!(
+                    "{}: state target has {} dims, the batch's {}",
+                    src.name,
+                    s.state_target.len(),
+                    o.state_target_dim
+                )));
+            }
             o.state.extend_from_slice(&s.state);
+            o.state_target.extend_from_slice(&s.state_target);
             o.images.extend_from_slice(&s.image.data);
             o.instructions.push(s.instruction);
             o.actions.extend_from_slice(&s.actions);
@@ -368,7 +382,8 @@ impl Loader {
             }
             // Normalise with exact statistics of this dataset's frames, not meta/stats.json's averaged
             // per-episode quantiles (see `recompute_stats`); a mixture entry's own `stats` file still wins.
-            let mut exact: Vec<&str> = spec.state_key.iter().map(String::as_str).collect();
+            let mut exact: Vec<&str> =
+                spec.state_key.iter().chain(&spec.state_target_key).map(String::as_str).collect();
             if d.has_actions && d.stats.is_none() && ds.column(&spec.action_key).is_some() {
                 exact.push(&spec.action_key);
             }

@@ -37,6 +37,13 @@ pub struct SampleSpec {
     /// the proprioception pi0 / SmolVLA take), normalised with the dataset's stats of it in `norm`'s mode.
     /// None: the policy sees RGB only (the paper's setting).
     pub state_key: Option<String>,
+    /// Numeric feature at frame t that a policy with a `state_decoder` regresses from z during training
+    /// (e.g. `observation.environment_state`), normalised like `state_key`; never a policy input. Every
+    /// source of the mixture must have it.
+    pub state_target_key: Option<String>,
+    /// The dims of `state_target_key` that are the target, in this order (None: all of them), e.g. `[36, 37, 38]`
+    /// for Meta-World's goal position alone.
+    pub state_target_dims: Option<Vec<usize>>,
     /// Width of the masked zero actions of action-free samples when no source of the mixture has actions (a
     /// mixture of videos only: condition-space diagnostics, or the condition loss alone). With a labelled
     /// source its action width is used.
@@ -56,6 +63,8 @@ impl Default for SampleSpec {
             decode_future: true,
             decode_current: true,
             state_key: None,
+            state_target_key: None,
+            state_target_dims: None,
             action_dim: None,
         }
     }
@@ -84,6 +93,8 @@ pub struct Sample {
     pub future_frame_idx: Vec<usize>,
     /// [state_dim] the normalised `state_key` feature at t (empty without one).
     pub state: Vec<f32>,
+    /// [state_target_dim] the normalised `state_target_key` feature at t (empty without one).
+    pub state_target: Vec<f32>,
 }
 
 impl Sample {
@@ -185,8 +196,29 @@ pub fn build_sample(
         Some(key) => state_at(ds, name, episode, t, key, spec.norm)?,
         None => Vec::new(),
     };
+    let state_target = match &spec.state_target_key {
+        Some(key) => {
+            let v = state_at(ds, name, episode, t, key, spec.norm)?;
+            match &spec.state_target_dims {
+                None => v,
+                Some(dims) => dims
+                    .iter()
+                    .map(|&i| {
+                        v.get(i).copied().ok_or_else(|| {
+                            input_err(format!(
+                                "{name}: state_target_dims names dim {i} of '{key}', which has {}",
+                                v.len()
+                            ))
+                        })
+                    })
+                    .collect::<Result<_>>()?,
+            }
+        }
+        None => Vec::new(),
+    };
     Ok(Sample {
         state,
+        state_target,
         dataset: name.to_string(),
         episode,
         t,

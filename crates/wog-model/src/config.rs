@@ -13,6 +13,39 @@ pub struct PolicyConfig {
     pub future: FutureConfig,
     pub head: HeadConfig,
     pub predictor: PredictorConfig,
+    /// A training-only head regressing the data's `state_target_key` from z ([`crate::state_decoder`]): an
+    /// auxiliary loss that asks z to carry the scene's state. None (the paper's policy): the flow and
+    /// condition losses alone.
+    #[serde(default)]
+    pub state_decoder: Option<StateDecoderConfig>,
+}
+
+/// The state decoder's sizes: its input → `hidden` (GELU) → `dim`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StateDecoderConfig {
+    /// Width of the target (Meta-World's environment state: 39).
+    pub dim: i64,
+    #[serde(default = "two_five_six")]
+    pub hidden: i64,
+    #[serde(default)]
+    pub input: StateDecoderInput,
+}
+
+/// What the state decoder reads.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum StateDecoderInput {
+    /// z, the cognition token's last hidden state: the loss shapes the whole VLM.
+    #[default]
+    Z,
+    /// The keypoint tower's coordinates (needs `vlm.keypoints`): the loss trains the CNN to find the state in
+    /// the pixels, and reaches z only through the tower's token.
+    Keypoints,
+}
+
+fn two_five_six() -> i64 {
+    256
 }
 
 /// Prismatic-style VLM: vision encoder(s) fused by channel concatenation → MLP projector → causal LM.

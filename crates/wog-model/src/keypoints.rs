@@ -88,16 +88,18 @@ impl KeypointTower {
         Tensor::cat(&[ey, ex], -1)
     }
 
-    /// images [b, 3, H, W] in [0, 1] -> [b, tokens, dim]
-    pub fn forward(&self, images: &Tensor) -> Tensor {
+    /// images [b, 3, H, W] in [0, 1] -> the tokens [b, tokens, dim] and the keypoints they come from, the
+    /// expected (y, x) of each map flattened, [b, 2·keypoints].
+    pub fn forward(&self, images: &Tensor) -> (Tensor, Tensor) {
         let mut x = images * 2.0 - 1.0;
         for c in &self.convs {
             x = c.forward(&x).relu();
         }
         let kp = Self::spatial_softmax(&self.maps.forward(&x));
         let b = kp.size()[0];
-        let y = self.fc2.forward(&self.fc1.forward(&kp.reshape([b, -1])).gelu("none"));
-        y.view([b, self.tokens, self.dim])
+        let kp = kp.reshape([b, -1]);
+        let y = self.fc2.forward(&self.fc1.forward(&kp).gelu("none"));
+        (y.view([b, self.tokens, self.dim]), kp)
     }
 }
 

@@ -6,6 +6,7 @@
 //! - [`keypoints`]: an optional trainable CNN over the pixels, read out as spatial-softmax keypoints (beside the towers);
 //! - [`head`]: the DiT action head, rectified flow (τ = 0 noise → τ = 1 actions);
 //! - [`predictor`]: the condition predictor of stage II, 1 − cos toward O^c;
+//! - [`state_decoder`]: an optional training-only head regressing privileged state from z (an auxiliary loss);
 //! - [`losses`]: the objectives (L_I, L_II, vanilla, ablations) and which parameters train under each;
 //! - [`policy`]: composes them; `Policy::act` acts from the current frame only.
 
@@ -18,6 +19,7 @@ pub mod losses;
 pub mod policy;
 pub mod predictor;
 mod query;
+pub mod state_decoder;
 pub mod vlm;
 
 pub use config::PolicyConfig;

@@ -25,6 +25,9 @@ pub struct Objective {
     pub flow_weight: f64,
     #[serde(default = "one")]
     pub condition_weight: f64,
+    /// Weight of the state decoder's loss (a model with `state_decoder`; its data names the target).
+    #[serde(default = "one")]
+    pub state_weight: f64,
     /// Keep the VLM's vision towers frozen (the LM and projector still train).
     #[serde(default)]
     pub freeze_vision: bool,
@@ -50,6 +53,7 @@ impl Objective {
             condition_loss: false,
             flow_weight: 1.0,
             condition_weight: 1.0,
+            state_weight: 1.0,
             freeze_vision: false,
             freeze_vlm: false,
         }
@@ -68,6 +72,7 @@ impl Objective {
             "future" => self.future_in_head,
             "predictor" => self.condition_loss,
             "head" => true,
+            "state_decoder" => self.state_weight > 0.0,
             "vlm" if self.freeze_vlm => false,
             "vlm" => !(self.freeze_vision && name.starts_with("vlm.vision_backbone.")),
             _ => false,
@@ -78,12 +83,14 @@ impl Objective {
 /// Losses of one step.
 #[derive(Debug)]
 pub struct LossOutput {
-    /// The optimised scalar: flow_weight·flow + condition_weight·condition.
+    /// The optimised scalar: flow_weight·flow + condition_weight·condition + state_weight·state.
     pub total: Tensor,
     /// Rectified-flow velocity MSE over supervised action entries.
     pub flow: Tensor,
     /// 1 − cos toward the target (present when the objective has a condition loss).
     pub condition: Option<Tensor>,
+    /// MSE of the state decoder toward the normalised state target (a model with `state_decoder`).
+    pub state: Option<Tensor>,
     /// [tokens]: cosine between predicted and target condition per query token (detached).
     pub condition_cos_per_token: Option<Tensor>,
 }

@@ -7,6 +7,7 @@ use crate::future::FutureEncoder;
 use crate::head::DitHead;
 use crate::losses::{LossOutput, Objective};
 use crate::predictor::{cosine_loss, ConditionPredictor, TargetGroup};
+use crate::state_decoder::StateDecoder;
 use crate::vlm::Vlm;
 use crate::{PolicyError, Result};
 use wog_nn::{Device, Kind, Tensor, VarStore};
@@ -30,6 +31,9 @@ pub struct PolicyBatch {
     pub vision_features: Option<Tensor>,
     /// [b, head.state_dim]: the normalised state input, for a head configured with `state_dim`.
     pub state: Option<Tensor>,
+    /// [b, state_decoder.dim]: the normalised state the decoder regresses from z (training only; a model with
+    /// `state_decoder`, data with `state_target_key`).
+    pub state_target: Option<Tensor>,
     pub instructions: Vec<String>,
     /// [b, horizon, action_dim], normalised.
     pub actions: Tensor,
@@ -42,12 +46,14 @@ pub struct PolicyBatch {
 
 pub struct Policy {
     pub cfg: PolicyConfig,
-    /// Every trainable parameter: `vlm.*`, `future.*`, `head.*`, `predictor.*`.
+    /// Every trainable parameter: `vlm.*`, `future.*`, `head.*`, `predictor.*`, `state_decoder.*`.
     pub vs: VarStore,
     pub vlm: Vlm,
     pub future: FutureEncoder,
     pub head: DitHead,
     pub predictor: ConditionPredictor,
+    /// The training-only state decoder (`state_decoder.*`), when the config has one.
+    pub state_decoder: Option<StateDecoder>,
     /// Frozen foundation encoders, in a store of their own (never checkpointed with the policy).
     pub frozen: FrozenEncoders,
 }
@@ -73,7 +79,10 @@ impl Policy {
         let head = DitHead::new(&root / "head", &cfg.head, z_dim, cfg.future.qformer.out_dim, oc_tokens, image_tokens);
         let groups = Self::target_groups(cfg, &frozen);
         let predictor = ConditionPredictor::new(&root / "predictor", &cfg.predictor, z_dim, &groups);
-        let policy = Self { cfg: cfg.clone(), vs, vlm, future, head, predictor, frozen };
+        let kp = cfg.vlm.keypoints.as_ref().map(|k| k.keypoints);
+        let state_decoder =
+            cfg.state_decoder.as_ref().map(|c| StateDecoder::new(&root / "state_decoder", c, z_dim, kp)).transpose()?;
+        let policy = Self { cfg: cfg.clone(), vs, vlm, future, head, predictor, state_decoder, frozen };
         encoders::load_vlm_weights(&policy.vs, &cfg.vlm, lm_weights)?;
         Ok(policy)
     }
@@ -128,6 +137,21 @@ impl Policy {
         wog_nn::check_shape("batch.action_mask", &batch.action_mask, &[b, h.horizon]).map_err(input)?;
         wog_nn::check_shape("batch.has_actions", &batch.has_actions, &[b]).map_err(input)?;
         self.check_state(batch.state.as_ref(), b)?;
+        match (&self.state_decoder, &batch.state_target) {
+            (Some(d), Some(t)) => {
+                wog_nn::check_shape("batch.state_target", t, &[b, d.dim]).map_err(input)?;
+                if !bool::try_from(t.isfinite().all()).unwrap_or(false) {
+                    return Err(PolicyError::Input("batch.state_target: contains NaN or infinite values".into()));
+                }
+            }
+            (Some(d), None) => {
+                return Err(PolicyError::Input(format!(
+                    "batch.state_target: the model's state_decoder regresses a {}-D state; name it in data.sample.state_target_key",
+                    d.dim
+                )))
+            }
+            (None, _) => {}
+        }
         if batch.instructions.len() as i64 != b {
             return Err(PolicyError::Input(format!(
                 "batch.instructions: got {}, expected {b}",
@@ -212,7 +236,14 @@ impl Policy {
             condition = Some(l);
             per_token = Some(Tensor::cat(&cos_all, 0));
         }
-        Ok(LossOutput { total, flow, condition, condition_cos_per_token: per_token })
+        let state = match (&self.state_decoder, &batch.state_target) {
+            (Some(d), Some(t)) => Some(d.loss(&out, &t.to_device(self.device()).to_kind(Kind::Float))),
+            _ => None,
+        };
+        if let Some(l) = &state {
+            total = total + l * obj.state_weight;
+        }
+        Ok(LossOutput { total, flow, condition, state, condition_cos_per_token: per_token })
     }
 
     /// The VLM on a batch: from its precomputed tower features when given, else from its images.
@@ -427,6 +458,8 @@ pub struct ParamCount {
     pub cognition: u64,
     /// The keypoint tower (`vlm.keypoints`; 0 without one).
     pub keypoints: u64,
+    /// The training-only state decoder (`state_decoder`; 0 without one).
+    pub state_decoder: u64,
     pub future: u64,
     pub head: u64,
     pub predictor: u64,
@@ -445,7 +478,7 @@ impl ParamCount {
     }
     /// All trainable parameters of the policy.
     pub fn trainable(&self) -> u64 {
-        self.vlm() + self.future + self.head + self.predictor
+        self.vlm() + self.future + self.head + self.predictor + self.state_decoder
     }
 }
 
@@ -488,6 +521,10 @@ pub fn count_params(cfg: &PolicyConfig) -> Result<ParamCount> {
         lm_head: lm_cfg.num_params() - lm_cfg.num_params_model(),
         cognition: d as u64,
         keypoints: cfg.vlm.keypoints.as_ref().map_or(0, |k| crate::keypoints::KeypointTower::num_params(k, d)),
+        state_decoder: match &cfg.state_decoder {
+            Some(c) => StateDecoder::num_params(c, d, cfg.vlm.keypoints.as_ref().map(|k| k.keypoints))?,
+            None => 0,
+        },
         future: FutureEncoder::num_params(&cfg.future, &dims),
         head: DitHead::num_params(
             &cfg.head,

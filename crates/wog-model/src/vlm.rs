@@ -125,6 +125,8 @@ pub struct VlmOutput {
     /// [b, p, lm_dim]: the last hidden states at the p image positions (what the DiT cross-attends beside z
     /// with `head.image_tokens`).
     pub image: Tensor,
+    /// [b, 2·keypoints]: the keypoint tower's coordinates (`vlm.keypoints`), what its token is made from.
+    pub keypoints: Option<Tensor>,
 }
 
 pub struct Vlm {
@@ -263,6 +265,10 @@ impl Vlm {
                 )))
             }
         };
+        let (keypoints, coords) = match keypoints {
+            Some((t, c)) => (Some(t), Some(c)),
+            None => (None, None),
+        };
         let img = match &keypoints {
             Some(k) => Tensor::cat(&[&img, k], 1),
             None => img,
@@ -304,6 +310,6 @@ impl Vlm {
         let tail = h.narrow(1, total - last_k, last_k);
         let rows = Tensor::from_slice(&image_rows).to_device(device);
         let image = h.reshape([b * total, d]).index_select(0, &rows).view([b, p, d]);
-        Ok(VlmOutput { z, tail, image })
+        Ok(VlmOutput { z, tail, image, keypoints: coords })
     }
 }

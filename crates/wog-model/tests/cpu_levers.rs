@@ -124,7 +124,7 @@ fn a_keypoint_tower_reads_the_pixels_beside_the_towers_features() {
     let mut skip = cfg.clone();
     skip.vlm.keypoints.as_mut().unwrap().to_z = true;
     let q = Policy::new(&skip, Device::Cpu, 0).unwrap();
-    let tokens = q.vlm.keypoints.as_ref().unwrap().forward(&img);
+    let (tokens, _) = q.vlm.keypoints.as_ref().unwrap().forward(&img);
     let with_skip = q.vlm.forward_features(&feats, Some(&img), &instr, 4).unwrap().z;
     let expected = &live + tokens.mean_dim(1, false, Kind::Float);
     assert!(max_diff(&with_skip, &expected) < 1e-5, "to_z adds the tower's tokens to z");

@@ -163,6 +163,7 @@ fn smollm2_gguf_policy_matches_the_standalone_lm_and_trains_one_step() {
         images: Tensor::rand([2, 3, s, s], o),
         vision_features: None,
         state: None,
+        state_target: None,
         instructions: vec!["pick up the red block".into(), "open the drawer".into()],
         actions: Tensor::rand([2, 16, cfg.head.action_dim], o) * 2.0 - 1.0,
         action_mask: Tensor::ones([2, 16], o),

@@ -32,6 +32,7 @@ pub fn random_batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
         images: Tensor::rand([b, 3, s, s], opts),
         vision_features: None,
         state: None,
+        state_target: None,
         instructions: (0..b).map(|i| format!("pick up the red block number {i} and place it in the bowl")).collect(),
         actions: Tensor::randn([b, cfg.head.horizon, cfg.head.action_dim], opts).clamp(-1.0, 1.0),
         action_mask: Tensor::ones([b, cfg.head.horizon], opts),

@@ -43,6 +43,9 @@ pub struct HostBatch {
     /// [b, state_dim]: the normalised state input (empty, state_dim 0, when the data names no `state_key`).
     pub state: Vec<f32>,
     pub state_dim: usize,
+    /// [b, state_target_dim]: the normalised state target of a `state_decoder` (empty without `state_target_key`).
+    pub state_target: Vec<f32>,
+    pub state_target_dim: usize,
     /// Dataset index of every sample (for per-dataset loss shares).
     pub dataset: Vec<usize>,
 }
@@ -93,6 +96,7 @@ impl HostBatch {
             future_features: self.future_features.as_ref().map(|f| f.rows(start, len)),
             image_features: self.image_features.as_ref().map(|f| f.rows(start, len)),
             state: cut(&self.state, n, start, len),
+            state_target: cut(&self.state_target, n, start, len),
             dataset: self.dataset[start..start + len].to_vec(),
             ..self.clone()
         }
@@ -122,10 +126,13 @@ impl HostBatch {
             .map(|x| Tensor::from_slice(&x.data).view([b, x.tokens as i64, x.dim as i64]).to_device(device));
         let state = (self.state_dim > 0)
             .then(|| Tensor::from_slice(&self.state).view([b, self.state_dim as i64]).to_device(device));
+        let state_target = (self.state_target_dim > 0)
+            .then(|| Tensor::from_slice(&self.state_target).view([b, self.state_target_dim as i64]).to_device(device));
         PolicyBatch {
             images,
             vision_features,
             state,
+            state_target,
             instructions: self.instructions.clone(),
             actions: Tensor::from_slice(&self.actions)
                 .view([b, self.horizon as i64, self.action_dim as i64])

@@ -261,6 +261,8 @@ impl BatchSource for LerobotSource {
             image_features,
             state: b.state,
             state_dim: b.state_dim,
+            state_target: b.state_target,
+            state_target_dim: b.state_target_dim,
             dataset: b.dataset_ids,
         })
     }

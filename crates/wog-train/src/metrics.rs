@@ -81,6 +81,8 @@ pub type Series = Vec<(f64, f64)>;
 pub struct Curves {
     pub flow: Series,
     pub condition: Series,
+    /// The state decoder's loss (a model with `state_decoder`).
+    pub state: Series,
     pub lr: Series,
     pub grad_norm: Series,
     pub samples_per_s: Series,
@@ -102,6 +104,21 @@ fn number(obj: &serde_json::Map<String, serde_json::Value>, key: &str, what: &st
 }
 
 impl Curves {
+    /// Every series, training and held-out.
+    pub fn all(&self) -> [&Series; 9] {
+        [
+            &self.flow,
+            &self.condition,
+            &self.state,
+            &self.lr,
+            &self.grad_norm,
+            &self.samples_per_s,
+            &self.eval_flow,
+            &self.eval_future,
+            &self.eval_cos,
+        ]
+    }
+
     /// Parses the text of a `metrics.jsonl` (`metrics` names it in errors); fails when a line is not a JSON object
     /// with a numeric `step`, or when no line carries any curve.
     pub fn parse(text: &str, metrics: &Path) -> Result<Curves> {
@@ -127,9 +144,10 @@ impl Curves {
                 push_fields(eval, fields, step, &what)?;
                 continue;
             }
-            let fields: [(&str, &mut Series); 5] = [
+            let fields: [(&str, &mut Series); 6] = [
                 ("flow", &mut c.flow),
                 ("condition", &mut c.condition),
+                ("state", &mut c.state),
                 ("lr", &mut c.lr),
                 ("grad_norm", &mut c.grad_norm),
                 ("samples_per_s", &mut c.samples_per_s),
@@ -142,9 +160,7 @@ impl Curves {
                 }
             }
         }
-        let all =
-            [&c.flow, &c.condition, &c.lr, &c.grad_norm, &c.samples_per_s, &c.eval_flow, &c.eval_future, &c.eval_cos];
-        if all.iter().all(|s| s.is_empty()) {
+        if c.all().iter().all(|s| s.is_empty()) {
             return Err(bad(
             &metrics.display().to_string(),
             "no metrics found (expected lines with `step` and `flow`/`loss`/`condition`/`lr`/`grad_norm`, or `eval`)".into(),

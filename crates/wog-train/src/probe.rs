@@ -1,7 +1,8 @@
 //! Diagnostics of a trained policy on held-out demonstrations (`wog probe`):
 //!
 //! - **Does z carry the scene?** Ridge regression from an input (the cognition feature z, the frozen tower's
-//!   cached features pooled, or nothing) to parts of `observation.environment_state` (hand, object, goal
+//!   cached features pooled, the keypoint tower's coordinates and the state decoder's predictions where the
+//!   policy has them, or nothing) to parts of `observation.environment_state` (hand, object, goal
 //!   positions), fitted on half of the episodes and scored as R² on the other half.
 //! - **Open-loop action error**: seeded chunks sampled from the policy against the expert's chunk at the same
 //!   frames, in the robot's action units, beside the dataset-mean chunk.
@@ -164,6 +165,8 @@ pub fn run(
     let env = Tensor::from_slice(&fr.env).view([n as i64, env_dim as i64]).to_kind(Kind::Double);
     // z and sampled chunks, in batches.
     let mut zs = Vec::new();
+    // The keypoint tower's coordinates and the state decoder's predictions, when the policy has them.
+    let (mut kps, mut decoded) = (Vec::new(), Vec::new());
     let mut samples = Vec::new();
     for start in (0..n).step_by(64) {
         let len = 64.min(n - start);
@@ -191,7 +194,14 @@ pub fn run(
                 policy.head.sample_from(&cond, &noise, policy.cfg.head.sample_steps).to_device(wog_nn::Device::Cpu),
             );
         }
-        zs.push(out.z.to_kind(Kind::Double).to_device(wog_nn::Device::Cpu));
+        let cpu = |t: &Tensor| t.to_kind(Kind::Double).to_device(wog_nn::Device::Cpu);
+        if let Some(k) = &out.keypoints {
+            kps.push(cpu(k));
+        }
+        if let Some(d) = &policy.state_decoder {
+            decoded.push(cpu(&d.forward(&out)));
+        }
+        zs.push(cpu(&out.z));
     }
     let z = Tensor::cat(&zs, 0);
     let fit: Vec<bool> = fr.episode.iter().map(|&e| e % 2 == 0).collect();
@@ -203,6 +213,10 @@ pub fn run(
         ("dino-all", feats.reshape([n as i64, -1]).to_kind(Kind::Double)),
         ("z", z),
     ];
+    let inputs = inputs
+        .into_iter()
+        .chain((!kps.is_empty()).then(|| ("keypoints", Tensor::cat(&kps, 0))))
+        .chain((!decoded.is_empty()).then(|| ("state decoder", Tensor::cat(&decoded, 0))));
     let mut rows = Vec::new();
     for (name, x) in inputs {
         let mut r2 = Vec::new();

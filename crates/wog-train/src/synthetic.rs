@@ -176,6 +176,8 @@ impl BatchSource for SyntheticSource {
             image_features: None,
             state: Vec::new(),
             state_dim: 0,
+            state_target: Vec::new(),
+            state_target_dim: 0,
             dataset: Vec::with_capacity(size),
         };
         for _ in 0..size {

@@ -178,7 +178,7 @@ impl Trainer {
             let t0 = Instant::now();
             let base_seed = step_seed(self.cfg.run.seed, self.step);
             let accum = self.cfg.batch.accumulation;
-            let (mut l_tot, mut l_flow, mut l_cond) = (0.0, 0.0, None::<f64>);
+            let (mut l_tot, mut l_flow, mut l_cond, mut l_state) = (0.0, 0.0, None::<f64>, None::<f64>);
             let (mut data_s, mut fwd_s, mut bwd_s) = (0.0, 0.0, 0.0);
             let mut share = vec![0usize; names.len().max(1)];
             for m in 0..accum {
@@ -208,6 +208,9 @@ impl Trainer {
                 if let Some(c) = &out.condition {
                     *l_cond.get_or_insert(0.0) += f64::try_from(c).unwrap_or(f64::NAN) / accum as f64;
                 }
+                if let Some(c) = &out.state {
+                    *l_state.get_or_insert(0.0) += f64::try_from(c).unwrap_or(f64::NAN) / accum as f64;
+                }
             }
             let tr = Instant::now();
             self.dp.reduce_gradients(self.step)?;
@@ -215,12 +218,13 @@ impl Trainer {
             if self.dp.world() > 1 {
                 // Logged losses are averages over the ranks, dataset shares counts over the global batch.
                 let w = self.dp.world() as f64;
-                let mut v = vec![l_tot / w, l_flow / w, l_cond.unwrap_or(0.0) / w];
+                let mut v = vec![l_tot / w, l_flow / w, l_cond.unwrap_or(0.0) / w, l_state.unwrap_or(0.0) / w];
                 v.extend(share.iter().map(|&c| c as f64));
                 self.dp.sum(&mut v, self.step)?;
                 (l_tot, l_flow) = (v[0], v[1]);
                 l_cond = l_cond.map(|_| v[2]);
-                share.iter_mut().zip(&v[3..]).for_each(|(c, x)| *c = x.round() as usize);
+                l_state = l_state.map(|_| v[3]);
+                share.iter_mut().zip(&v[4..]).for_each(|(c, x)| *c = x.round() as usize);
             }
             if !l_tot.is_finite() {
                 return Err(TrainError::Diverged { step: self.step, loss: l_tot });
@@ -240,7 +244,7 @@ impl Trainer {
                 let shares: serde_json::Map<String, serde_json::Value> =
                     names.iter().zip(&share).map(|(n, &c)| (n.clone(), json!(c as f64 / samples))).collect();
                 metrics.log(&json!({
-                    "step": self.step, "loss": l_tot, "flow": l_flow, "condition": l_cond, "lr": lr,
+                    "step": self.step, "loss": l_tot, "flow": l_flow, "condition": l_cond, "state": l_state, "lr": lr,
                     "grad_norm": gnorm, "samples_per_s": samples / dt, "step_s": dt,
                     "data_s": data_s, "forward_s": fwd_s, "backward_s": bwd_s, "optim_s": opt_s, "dataset_share": shares,
                     "all_reduce_s": reduce_s, "world_size": self.dp.world(),
@@ -251,7 +255,10 @@ impl Trainer {
                 sps_smooth = if sps_smooth > 0.0 { 0.95 * sps_smooth + 0.05 * samples / dt } else { samples / dt };
                 metrics.bar.set_position(self.step);
                 let cond = l_cond.map(|c| format!(" condition {c:.4}")).unwrap_or_default();
-                metrics.bar.set_message(format!("flow {l_flow:.4}{cond} | {sps_smooth:.0} samples/s | lr {lr:.2e}"));
+                let state = l_state.map(|c| format!(" state {c:.4}")).unwrap_or_default();
+                metrics
+                    .bar
+                    .set_message(format!("flow {l_flow:.4}{cond}{state} | {sps_smooth:.0} samples/s | lr {lr:.2e}"));
             }
             if self.cfg.run.eval_every > 0 && self.step % self.cfg.run.eval_every as u64 == 0 {
                 // Every rank evaluates its shard of the held-out batches (averaged over ranks); rank 0 logs.

@@ -155,3 +155,43 @@ fn loader_normalises_with_exact_quantiles_not_averaged_per_episode_ones() {
     unnormalise(stats, NormMode::BoundsQ99, None, &mut chunk).unwrap();
     assert!((chunk[2] + 1.0).abs() < 1e-3, "open command came back as {}", chunk[2]);
 }
+
+/// A state target (`state_target_key`, what a policy's state decoder regresses from z) is the named feature at
+/// frame t, normalised as the loader normalises that feature: named as the action, it is each chunk's first action.
+#[test]
+fn a_state_target_is_the_feature_at_t_normalised_like_the_rest() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write(&root, &[20, 6, 12], wog_data::lerobot::ImageStorage::Png);
+    let spec = SampleSpec { decode_future: false, state_target_key: Some("action".into()), ..SampleSpec::default() };
+    let mix: wog_data::MixtureConfig =
+        toml::from_str(&format!("[[datasets]]\nname = \"d\"\npath = \"{}\"\n", root.display())).unwrap();
+    let mix = wog_data::Mixture::new(mix, None).unwrap();
+    let cfg = wog_data::LoaderConfig { batch_size: 8, ..Default::default() };
+    let loader = wog_data::Loader::from_mixture(&mix, std::path::Path::new("/"), &spec, cfg.clone()).unwrap();
+    let b = loader.batch_at(0).unwrap();
+    assert_eq!((b.state_target_dim, b.state_target.len(), b.state_dim), (3, 8 * 3, 0));
+    for i in 0..8 {
+        let first = &b.actions[i * 16 * 3..i * 16 * 3 + 3];
+        assert_eq!(&b.state_target[i * 3..i * 3 + 3], first, "sample {i} at {:?}", b.positions[i]);
+    }
+    assert!(b.state_target.iter().any(|v| v.abs() > 0.1), "not all zeros: {:?}", b.state_target);
+    // Chosen dims, in the order given.
+    let picked = SampleSpec { state_target_dims: Some(vec![2, 0]), ..spec.clone() };
+    let l = wog_data::Loader::from_mixture(&mix, std::path::Path::new("/"), &picked, cfg.clone()).unwrap();
+    let p = l.batch_at(0).unwrap();
+    assert_eq!(p.state_target_dim, 2);
+    for i in 0..8 {
+        assert_eq!(&p.state_target[i * 2..i * 2 + 2], &[b.state_target[i * 3 + 2], b.state_target[i * 3]]);
+    }
+    let past = SampleSpec { state_target_dims: Some(vec![3]), ..spec.clone() };
+    let l = wog_data::Loader::from_mixture(&mix, std::path::Path::new("/"), &past, cfg.clone()).unwrap();
+    let e = l.batch_at(0).unwrap_err().to_string();
+    assert!(e.contains("state_target_dims") && e.contains("dim 3"), "{e}");
+    let spec = SampleSpec { state_target_key: Some("observation.environment_state".into()), ..spec };
+    let e = match wog_data::Loader::from_mixture(&mix, std::path::Path::new("/"), &spec, Default::default()) {
+        Ok(l) => l.batch_at(0).map(|_| ()).unwrap_err().to_string(),
+        Err(e) => e.to_string(),
+    };
+    assert!(e.contains("observation.environment_state"), "{e}");
+}

@@ -19,6 +19,7 @@ pub fn batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
         images: Tensor::rand([b, 3, s, s], o),
         vision_features: None,
         state: None,
+        state_target: None,
         instructions: (0..b).map(|i| format!("task number {i}")).collect(),
         actions: Tensor::rand([b, 16, cfg.head.action_dim], o) * 2.0 - 1.0,
         action_mask: Tensor::ones([b, 16], o),
