@@ -254,21 +254,12 @@ impl Shared {
                     src.name, s.action_dim, spec.horizon, spec.num_future, o.action_dim, o.horizon, o.num_future
                 )));
             }
-            if s.state.len() != o.state_dim {
-                return Err(input_err(format!(
-                    "{}: state has {} dims, the batch's {}",
-                    src.name,
-                    s.state.len(),
-                    o.state_dim
-                )));
-            }
-            if s.state_target.len() != o.state_target_dim {
-                return Err(input_err(format!(
-                    "{}: state target has {} dims, the batch's {}",
-                    src.name,
-                    s.state_target.len(),
-                    o.state_target_dim
-                )));
+            for (what, got, want) in
+                [("state", s.state.len(), o.state_dim), ("state target", s.state_target.len(), o.state_target_dim)]
+            {
+                if got != want {
+                    return Err(input_err(format!("{}: {what} has {got} dims, the batch's {want}", src.name)));
+                }
             }
             o.state.extend_from_slice(&s.state);
             o.state_target.extend_from_slice(&s.state_target);

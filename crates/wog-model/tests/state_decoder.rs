@@ -19,6 +19,13 @@ fn target(b: i64, dim: i64) -> Tensor {
     })
 }
 
+/// Whether some parameter named `prefix…` has a non-zero gradient.
+fn reached(p: &Policy, prefix: &str) -> bool {
+    wog_nn::io::named_variables(&p.vs).iter().any(|(n, t)| {
+        n.starts_with(prefix) && t.grad().defined() && f64::try_from(t.grad().abs().sum(Kind::Float)).unwrap() > 0.0
+    })
+}
+
 #[test]
 fn its_count_is_what_is_allocated_and_the_trainable_rule_follows_its_weight() {
     let cfg = with_decoder(5);
@@ -51,12 +58,7 @@ fn its_loss_joins_the_total_and_trains_z_through_the_vlm() {
     assert!(state > 0.0 && (tot - flow - 0.5 * state).abs() < 1e-6, "total {tot} = flow {flow} + 0.5 · {state}");
     // The state loss alone reaches the decoder and the LM that makes z.
     out.state.unwrap().backward();
-    let grads = wog_nn::io::named_variables(&p.vs);
-    let reached = |prefix: &str| {
-        grads.iter().any(|(n, t)| {
-            n.starts_with(prefix) && t.grad().defined() && f64::try_from(t.grad().abs().sum(Kind::Float)).unwrap() > 0.0
-        })
-    };
+    let reached = |prefix: &str| reached(&p, prefix);
     assert!(reached("state_decoder.fc2"), "the decoder trains");
     assert!(reached("vlm.language_model"), "its gradient reaches the LM through z");
     assert!(!reached("head."), "the state loss does not touch the action head");
@@ -115,12 +117,7 @@ fn a_decoder_on_the_keypoints_trains_the_tower_and_not_the_lm() {
     b.state_target = Some(target(3, 5));
     let out = p.loss(&b, &obj).unwrap();
     out.state.unwrap().backward();
-    let vars = wog_nn::io::named_variables(&p.vs);
-    let reached = |prefix: &str| {
-        vars.iter().any(|(n, t)| {
-            n.starts_with(prefix) && t.grad().defined() && f64::try_from(t.grad().abs().sum(Kind::Float)).unwrap() > 0.0
-        })
-    };
+    let reached = |prefix: &str| reached(&p, prefix);
     assert!(reached("vlm.keypoint_tower.conv"), "the loss finds the state through the CNN");
     assert!(!reached("vlm.language_model"), "and does not cross the LM");
 }
