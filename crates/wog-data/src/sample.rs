@@ -37,7 +37,7 @@ pub struct SampleSpec {
     /// the proprioception pi0 / SmolVLA take), normalised with the dataset's stats of it in `norm`'s mode.
     /// None: the policy sees RGB only (the paper's setting).
     pub state_key: Option<String>,
-    /// Numeric feature at frame t that a policy with a `state_decoder` regresses from z during training
+    /// Numeric feature at frame t that a policy with a `state_decoder` regresses during training
     /// (e.g. `observation.environment_state`), normalised like `state_key`; never a policy input. Every
     /// source of the mixture must have it.
     pub state_target_key: Option<String>,

@@ -13,8 +13,8 @@ pub struct PolicyConfig {
     pub future: FutureConfig,
     pub head: HeadConfig,
     pub predictor: PredictorConfig,
-    /// A training-only head regressing the data's `state_target_key` from z ([`crate::state_decoder`]): an
-    /// auxiliary loss that asks z to carry the scene's state. None (the paper's policy): the flow and
+    /// A training-only head regressing the data's `state_target_key` from z or the keypoint tower's coordinates
+    /// ([`crate::state_decoder`]): an auxiliary loss that asks the policy to carry the scene's state. None (the paper's policy): the flow and
     /// condition losses alone.
     #[serde(default)]
     pub state_decoder: Option<StateDecoderConfig>,

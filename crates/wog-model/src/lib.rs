@@ -6,7 +6,7 @@
 //! - [`keypoints`]: an optional trainable CNN over the pixels, read out as spatial-softmax keypoints (beside the towers);
 //! - [`head`]: the DiT action head, rectified flow (τ = 0 noise → τ = 1 actions);
 //! - [`predictor`]: the condition predictor of stage II, 1 − cos toward O^c;
-//! - [`state_decoder`]: an optional training-only head regressing privileged state from z (an auxiliary loss);
+//! - [`state_decoder`]: an optional training-only head regressing privileged state from z or the keypoints (an auxiliary loss);
 //! - [`losses`]: the objectives (L_I, L_II, vanilla, ablations) and which parameters train under each;
 //! - [`policy`]: composes them; `Policy::act` acts from the current frame only.
 
