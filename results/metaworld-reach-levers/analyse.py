@@ -37,6 +37,7 @@ ROWS = [
     ("… the goal alone (`state_target_dims = [36, 37, 38]`), seed 0", HERE / "sdgoal-s0.json"),
     ("… the goal alone, weight 10, seed 0", HERE / "sdgoal10-s0.json"),
     ("… the goal alone + 200 action-free layouts (half of each batch), seed 0", HERE / "sdaf-s0.json"),
+    ("… the layouts as a quarter of each batch, 4000 steps, seed 0", HERE / "sdaf25-s0.json"),
     ("WoG (stage I 1500 + stage II 1500 steps), seed 0", HERE / "wog-s0.json"),
     ("WoG with the keypoint tower, seed 0", HERE / "wogkp-s0.json"),
     ("head given the true 39-D state instead of z, seed 0", HERE / "oracle-s0.json"),
