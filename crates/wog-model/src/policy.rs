@@ -138,12 +138,7 @@ impl Policy {
         wog_nn::check_shape("batch.has_actions", &batch.has_actions, &[b]).map_err(input)?;
         self.check_state(batch.state.as_ref(), b)?;
         match (&self.state_decoder, &batch.state_target) {
-            (Some(d), Some(t)) => {
-                wog_nn::check_shape("batch.state_target", t, &[b, d.dim]).map_err(input)?;
-                if !bool::try_from(t.isfinite().all()).unwrap_or(false) {
-                    return Err(PolicyError::Input("batch.state_target: contains NaN or infinite values".into()));
-                }
-            }
+            (Some(d), Some(t)) => wog_nn::check_shape("batch.state_target", t, &[b, d.dim]).map_err(input)?,
             (Some(d), None) => {
                 return Err(PolicyError::Input(format!(
                     "batch.state_target: the model's state_decoder regresses a {}-D state; name it in data.sample.state_target_key",
@@ -161,7 +156,13 @@ impl Policy {
         if let Some(i) = batch.instructions.iter().position(|s| s.trim().is_empty()) {
             return Err(PolicyError::Input(format!("batch.instructions[{i}]: empty, expected a task description")));
         }
-        for (name, t) in [("batch.images", &batch.images), ("batch.actions", &batch.actions)] {
+        let finite = [
+            ("batch.images", Some(&batch.images)),
+            ("batch.actions", Some(&batch.actions)),
+            ("batch.state_target", batch.state_target.as_ref()),
+        ];
+        for (name, t) in finite {
+            let Some(t) = t else { continue };
             if !bool::try_from(t.isfinite().all()).unwrap_or(false) {
                 return Err(PolicyError::Input(format!("{name}: contains NaN or infinite values")));
             }
