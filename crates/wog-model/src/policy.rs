@@ -128,9 +128,7 @@ impl Policy {
                     wog_nn::check_shape("batch.images (vlm.keypoints reads them)", &batch.images, &[b, 3, s, s])
                         .map_err(input)?;
                 }
-                if !bool::try_from(f.isfinite().all()).unwrap_or(false) {
-                    return Err(PolicyError::Input("batch.vision_features: contains NaN or infinite values".into()));
-                }
+                check_finite("batch.vision_features", f)?;
             }
         }
         wog_nn::check_shape("batch.actions", &batch.actions, &[b, h.horizon, h.action_dim]).map_err(input)?;
@@ -162,17 +160,14 @@ impl Policy {
             ("batch.state_target", batch.state_target.as_ref()),
         ];
         for (name, t) in finite {
-            let Some(t) = t else { continue };
-            if !bool::try_from(t.isfinite().all()).unwrap_or(false) {
-                return Err(PolicyError::Input(format!("{name}: contains NaN or infinite values")));
+            if let Some(t) = t {
+                check_finite(name, t)?;
             }
         }
         if let Some(FutureInput::Frames(f)) = &batch.future {
             let nf = self.cfg.future.num_frames as i64;
             wog_nn::check_shape("batch.future", f, &[b, nf, 3, -1, -1]).map_err(input)?;
-            if !bool::try_from(f.isfinite().all()).unwrap_or(false) {
-                return Err(PolicyError::Input("batch.future: contains NaN or infinite values".into()));
-            }
+            check_finite("batch.future", f)?;
         }
         Ok(())
     }
@@ -183,10 +178,7 @@ impl Policy {
             (None, None) => Ok(()),
             (Some(d), Some(s)) => {
                 wog_nn::check_shape("state", s, &[b, d]).map_err(input)?;
-                if !bool::try_from(s.isfinite().all()).unwrap_or(false) {
-                    return Err(PolicyError::Input("state: contains NaN or infinite values".into()));
-                }
-                Ok(())
+                check_finite("state", s)
             }
             (Some(d), None) => Err(PolicyError::Input(format!(
                 "state: this policy takes a {d}-D state input (head.state_dim); none was given"
@@ -238,7 +230,10 @@ impl Policy {
             per_token = Some(Tensor::cat(&cos_all, 0));
         }
         let state = match (&self.state_decoder, &batch.state_target) {
-            (Some(d), Some(t)) => Some(d.loss(&out, &t.to_device(self.device()).to_kind(Kind::Float))),
+            // At weight 0 the decoder does not train (`Objective::trainable`): its forward would be wasted work.
+            (Some(d), Some(t)) if obj.state_weight > 0.0 => {
+                Some(d.loss(&out, &t.to_device(self.device()).to_kind(Kind::Float)))
+            }
             _ => None,
         };
         if let Some(l) = &state {
@@ -435,6 +430,15 @@ impl Policy {
     /// Parameter count of the trainable store (allocated).
     pub fn num_params(&self) -> u64 {
         wog_nn::params::count(&self.vs)
+    }
+}
+
+/// An input error naming `name` unless every value of `t` is finite.
+fn check_finite(name: &str, t: &Tensor) -> Result<()> {
+    if bool::try_from(t.isfinite().all()).unwrap_or(false) {
+        Ok(())
+    } else {
+        Err(PolicyError::Input(format!("{name}: contains NaN or infinite values")))
     }
 }
 

@@ -62,6 +62,13 @@ fn its_loss_joins_the_total_and_trains_z_through_the_vlm() {
     assert!(reached("state_decoder.fc2"), "the decoder trains");
     assert!(reached("vlm.language_model"), "its gradient reaches the LM through z");
     assert!(!reached("head."), "the state loss does not touch the action head");
+
+    // At weight 0 the decoder does not train, so it does not run either: no state loss, the total is the flow's.
+    let off = Objective { state_weight: 0.0, ..Objective::vanilla() };
+    wog_nn::manual_seed(9);
+    let out = p.loss(&b, &off).unwrap();
+    assert!(out.state.is_none(), "no state loss at weight 0");
+    assert_eq!(f64::try_from(&out.total).unwrap(), f64::try_from(&out.flow).unwrap());
 }
 
 #[test]
