@@ -25,6 +25,12 @@ Dataset features (fps 80, Meta-World's control rate):
 Frame t holds the observation before action t; frame `success_step - 1` (expert_success.json) is the one whose
 action first succeeded, the --hold frames after it keep the expert acting.
 
+The experts start every episode from one home pose and go nearly straight to their target, so the hand's position
+alone tells where the goal lies in every frame but the first few. `--start-jitter M` first moves the hand, unrecorded,
+to a start within M metres of home on each axis (seeded per layout), and records the expert from there. Measured on
+reach alone (20 demos, RESULTS.md, issue 12, nineteenth session): M = 0.08 made the held-out policy worse (5/40
+against 15/40), so the default stays 0.
+
 Also writes <out>/expert_success.json: per task the expert's success rate on the layouts tried,
 episodes kept, steps, and generation time.
 
@@ -78,13 +84,44 @@ def features(action_free: bool, size: int = simlib.IMAGE_SIZE) -> dict:
     return out
 
 
-def run_expert_episode(env: simlib.EpisodeEnv, policy, layout, record: bool = True, hold: int = 0) -> dict:
+def move_hand(env: simlib.EpisodeEnv, obs: np.ndarray, target: np.ndarray, gripper: float, max_steps: int = 40):
+    """Drives the hand toward `target` (xyz, m) with a proportional controller, unrecorded; returns the last obs."""
+    for _ in range(max_steps):
+        delta = target - obs[:3]
+        if np.linalg.norm(delta) < 0.005:
+            break
+        # An action of 1 moves the mocap 1 cm (Meta-World's action_scale 1/100): close half the gap a step.
+        a = np.concatenate([np.clip(50.0 * delta, -1.0, 1.0), [gripper]]).astype(np.float32)
+        obs, _, _, _, _ = env.step(a)
+    return obs
+
+
+def start_target(rng: np.random.Generator, hand: np.ndarray, jitter: float) -> np.ndarray:
+    """A start for the hand drawn uniformly within `jitter` m of `hand` on each axis, kept above the table."""
+    t = hand + rng.uniform(-jitter, jitter, size=3)
+    t[2] = max(t[2], 0.05)
+    return t
+
+
+def run_expert_episode(env: simlib.EpisodeEnv, policy, layout, record: bool = True, hold: int = 0,
+                       start_jitter: float = 0.0, rng_seed: int = 0) -> dict:
     """Runs the scripted expert from `layout` until success (then `hold` more steps) or the step cap.
 
+    With `start_jitter` > 0 the hand is first moved, unrecorded, to a start drawn within that many metres of its
+    home on each axis (seeded by `rng_seed`, so a replay is the same episode): the experts start every episode
+    from one home pose and go nearly straight to their target, so without it the hand's position alone tells a
+    policy where the goal lies in every frame but the first few.
+
     Returns {"success", "success_step" (steps up to and including the first success), "steps" (recorded),
-    and (if record) "images" [T,H,W,3] u8, "state" [T,4], "env_state" [T,39], "action" [T,4] float32, "render_s"}.
+    "start" [3] (the hand where recording began), and (if record) "images" [T,H,W,3] u8, "state" [T,4],
+    "env_state" [T,39], "action" [T,4] float32, "render_s"}.
     """
     img, obs = env.reset(layout)
+    if start_jitter > 0:
+        target = start_target(np.random.default_rng(rng_seed), obs[:3], start_jitter)
+        obs = move_hand(env, obs, target, float(np.clip(policy.get_action(obs), -1.0, 1.0)[3]))
+        img = env.render() if record else img
+    start = np.asarray(obs[:3], dtype=np.float32)
     images, states, env_states, actions = [], [], [], []
     success, success_step, render_s = False, 0, 0.0
     for _ in range(env.max_steps):
@@ -103,7 +140,8 @@ def run_expert_episode(env: simlib.EpisodeEnv, policy, layout, record: bool = Tr
             t0 = time.perf_counter()
             img = env.render()
             render_s += time.perf_counter() - t0
-    out = {"success": success, "success_step": success_step, "steps": len(actions), "render_s": render_s}
+    out = {"success": success, "success_step": success_step, "steps": len(actions), "render_s": render_s,
+           "start": start}
     if record:
         out.update(
             images=np.stack(images),
@@ -129,7 +167,8 @@ def generate_task(job) -> tuple[dict, list[dict]]:
 
     Picklable in and out, so that --workers can run tasks in separate processes.
     """
-    task, instruction, episodes, train_seed, eval_seed, max_attempts, hold, progress, shift, view_name, size = job
+    (task, instruction, episodes, train_seed, eval_seed, max_attempts, hold, progress, shift, view_name, size,
+     start_jitter) = job
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
     t0 = time.perf_counter()
     env = simlib.EpisodeEnv(task, size=size, shift=simlib.VisualShift.parse(shift), view_name=view_name)
@@ -142,12 +181,14 @@ def generate_task(job) -> tuple[dict, list[dict]]:
                 break
             # Pass 1 without rendering (physics only, fast): failed layouts cost no frames.
             # Expert and simulator are deterministic, so pass 2 replays the same episode.
-            probe = run_expert_episode(env, policy, layout, record=False, hold=hold)
+            ep_seed = seed * 100_003 + li
+            probe = run_expert_episode(env, policy, layout, record=False, hold=hold, start_jitter=start_jitter,
+                                       rng_seed=ep_seed)
             tried += 1
             if not probe["success"]:
                 failures.append({"seed": seed, "layout": li, "steps": probe["steps"]})
                 continue
-            ep = run_expert_episode(env, policy, layout, hold=hold)
+            ep = run_expert_episode(env, policy, layout, hold=hold, start_jitter=start_jitter, rng_seed=ep_seed)
             render_s += ep["render_s"]
             if not ep["success"] or ep["steps"] != probe["steps"]:
                 raise RuntimeError(f"{task} seed {seed} layout {li}: expert replay was not deterministic")
@@ -155,7 +196,8 @@ def generate_task(job) -> tuple[dict, list[dict]]:
             if progress and len(kept) % 10 == 0:
                 print(f"  {task}: {len(kept)}/{episodes} demos ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
             frames += ep["steps"]
-            sources.append({"seed": seed, "layout": li, "steps": ep["steps"], "success_step": ep["success_step"]})
+            sources.append({"seed": seed, "layout": li, "steps": ep["steps"], "success_step": ep["success_step"],
+                            "start": [round(float(v), 4) for v in ep["start"]]})
         if len(kept) >= episodes or tried >= max_attempts:
             break
     env.close()
@@ -168,6 +210,7 @@ def generate_task(job) -> tuple[dict, list[dict]]:
         "expert_success_rate": len(kept) / tried if tried else 0.0,
         "failures": failures,
         "hold": hold,
+        "start_jitter": start_jitter,
         "success_step_mean": float(np.mean([e["success_step"] for e in kept])) if kept else 0.0,
         "steps_mean": float(np.mean(steps)) if steps else 0.0,
         "steps_min": int(min(steps)) if steps else 0,
@@ -199,13 +242,16 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=simlib.IMAGE_SIZE,
                     help="image side in px (default %(default)s); eval.py must use the same")
     ap.add_argument("--shift", default="none", help="visual shift of the recording: none, lighting, table, camera, a+b")
+    ap.add_argument("--start-jitter", type=float, default=0.0,
+                    help="move the hand, unrecorded, to a start up to this many metres from home on each axis "
+                         "before the expert runs (default 0: every demo starts from the home pose)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     if args.seed == args.eval_seed:
         print(f"error: --seed {args.seed} equals the evaluation seed; demos must come from other layouts", file=sys.stderr)
         return 2
-    if args.episodes < 1 or args.size < 16:
-        print("error: --episodes must be >= 1 and --size >= 16", file=sys.stderr)
+    if args.episodes < 1 or args.size < 16 or args.start_jitter < 0:
+        print("error: --episodes must be >= 1, --size >= 16 and --start-jitter >= 0", file=sys.stderr)
         return 2
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
     try:
@@ -235,11 +281,13 @@ def main(argv=None) -> int:
         "fps": simlib.FPS,
         "action_free": args.action_free,
         "shift": shift,
+        "start_jitter": args.start_jitter,
         "tasks": {},
     }
     t_all = time.perf_counter()
     jobs = [
-        (task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, args.hold, not args.no_progress, shift, args.view, args.size)
+        (task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, args.hold, not args.no_progress, shift, args.view, args.size,
+         args.start_jitter)
         for task, instr in tasks
     ]
     if args.workers > 1:

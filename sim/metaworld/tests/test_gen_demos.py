@@ -142,6 +142,30 @@ def test_episodes_record_the_hold_frames_after_success(dataset):
     assert short["success"] and short["steps"] == short["success_step"] == r["episodes"][0]["success_step"]
 
 
+def test_start_jitter_moves_the_first_recorded_hand_and_replays_exactly():
+    """Every expert starts at one home pose and goes nearly straight to its target, so the hand's position alone tells
+    the goal in every frame but the first few; --start-jitter records each demo from a hand start of its own."""
+    env = simlib.EpisodeEnv("reach-v3")
+    pol = simlib.expert_policy("reach-v3")
+    lay = simlib.layouts("reach-v3", simlib.TRAIN_SEED)[0]
+    home = gen_demos.run_expert_episode(env, pol, lay, record=False, hold=0)
+    starts = []
+    for k in range(3):
+        ep = gen_demos.run_expert_episode(env, pol, lay, record=True, hold=0, start_jitter=0.08, rng_seed=k)
+        again = gen_demos.run_expert_episode(env, pol, lay, record=False, hold=0, start_jitter=0.08, rng_seed=k)
+        assert ep["success"] and again["steps"] == ep["steps"]
+        np.testing.assert_array_equal(again["start"], ep["start"])
+        # The recording begins where the hand was moved to: the first frame's state is that start.
+        np.testing.assert_allclose(ep["state"][0][:3], ep["start"], atol=1e-6)
+        off = np.abs(ep["start"] - home["start"])
+        assert off.max() <= 0.08 + 0.006 and ep["start"][2] >= 0.045, (ep["start"], home["start"])
+        starts.append(ep["start"])
+    env.close()
+    # Three seeds, three starts, each away from home.
+    assert min(np.linalg.norm(s - home["start"]) for s in starts) > 0.01
+    assert len({tuple(np.round(s, 4)) for s in starts}) == 3
+
+
 def test_render_settings_and_rotation():
     env = simlib.make_env("reach-v3")
     env.set_task(simlib.layouts("reach-v3", 0)[0])
