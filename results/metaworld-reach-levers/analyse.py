@@ -38,6 +38,8 @@ ROWS = [
     ("… the goal alone, weight 10, seed 0", HERE / "sdgoal10-s0.json"),
     ("… the goal alone + 200 action-free layouts (half of each batch), seed 0", HERE / "sdaf-s0.json"),
     ("… the layouts as a quarter of each batch, 4000 steps, seed 0", HERE / "sdaf25-s0.json"),
+    ("demos from hand starts within 8 cm of home (`--start-jitter 0.08`), seed 0", HERE / "jitter8-s0.json"),
+    ("default recipe, seed 0, trained again on a Zen 1 EPYC (nineteenth session)", HERE / "base-s0-zen1.json"),
     ("WoG (stage I 1500 + stage II 1500 steps), seed 0", HERE / "wog-s0.json"),
     ("WoG with the keypoint tower, seed 0", HERE / "wogkp-s0.json"),
     ("head given the true 39-D state instead of z, seed 0", HERE / "oracle-s0.json"),
