@@ -171,6 +171,14 @@ impl FeatureCache {
         views.map_or_else(|| base.clone(), |v| v.dir(&base))
     }
 
+    /// The cache of a further camera `image_key` (`SampleSpec::extra_image_keys`) beside the main camera's cache in
+    /// `dir`: `<dir>@<image_key>`. It holds the frames as recorded (view 0).
+    pub fn camera_dir(dir: &Path, image_key: &str) -> PathBuf {
+        let mut name = dir.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+        name.push(format!("@{image_key}"));
+        dir.with_file_name(name)
+    }
+
     /// Open an existing cache; `StaleCache` when it was built for other weights, another encoder, another
     /// dataset version, or other augmented `views` than these; `File` when missing or incomplete.
     pub fn open(

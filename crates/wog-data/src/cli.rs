@@ -103,13 +103,15 @@ pub fn dataset_stats(path: &Path) -> Result<NormStats> {
     Ok(fresh)
 }
 
-/// `wog cache build --dataset PATH --model ... [--views N]`: run one frozen encoder over every frame (each of its
-/// `views`, when given) with a progress bar, unless a valid cache exists; returns the cache folder. `encoder` maps
-/// [n] images to [n, tokens, dim].
+/// `wog cache build --dataset PATH --model ... [--views N] [--extra-image-key K]...`: run one frozen encoder over
+/// every frame (each of its `views`, when given) with a progress bar, unless a valid cache exists; then over every
+/// frame of each further camera in `extra_image_keys` (as recorded, into [`FeatureCache::camera_dir`]); returns the
+/// main camera's cache folder. `encoder` maps [n] images to [n, tokens, dim].
 #[allow(clippy::too_many_arguments)]
 pub fn cache_build(
     path: &Path,
     image_key: &str,
+    extra_image_keys: &[String],
     encoder_name: &str,
     weights_hash: &str,
     shape: (usize, usize),
@@ -139,5 +141,24 @@ pub fn cache_build(
     )?;
     pb.finish_and_clear();
     tracing::info!("feature cache {} {}", cache.dir().display(), if built { "built" } else { "up to date" });
+    for key in extra_image_keys {
+        let cdir = FeatureCache::camera_dir(&dir, key);
+        pb.reset();
+        pb.set_prefix(format!("cache {encoder_name} {key}"));
+        let (cache, built) = FeatureCache::open_or_build(
+            &cdir,
+            &ds,
+            key,
+            encoder_name,
+            weights_hash,
+            shape,
+            batch,
+            None,
+            encoder,
+            Some(&pb),
+        )?;
+        pb.finish_and_clear();
+        tracing::info!("feature cache {} {}", cache.dir().display(), if built { "built" } else { "up to date" });
+    }
     Ok(dir)
 }

@@ -33,6 +33,9 @@ pub struct Source {
     pub stats: Option<FeatureStats>,
     /// Future-frame features from a frozen encoder (then future frames are not decoded).
     pub cache: Option<Arc<FeatureCache>>,
+    /// With `cache_current`: one cache per camera of `spec.extra_image_keys`, in that order, whose current-frame
+    /// features follow the main camera's in `Batch::image_features` (`FeatureCache::camera_dir`).
+    pub extra_caches: Vec<Arc<FeatureCache>>,
     /// Global frame indices this source draws from (None: every frame): a train / held-out episode split.
     pub frames: Option<Arc<Vec<usize>>>,
     /// Also serve the current frame's cached features (`Batch::image_features`) instead of decoding it:
@@ -133,7 +136,9 @@ pub struct Batch {
     pub horizon: usize,
     pub action_dim: usize,
     pub num_future: usize,
-    /// [B, H, W, 3] u8
+    /// Cameras of the current frame: 1 + `SampleSpec::extra_image_keys`.
+    pub cameras: usize,
+    /// [B, cameras, H, W, 3] u8
     pub images: Vec<u8>,
     pub instructions: Vec<String>,
     /// [B, horizon, action_dim] f32, normalised
@@ -148,8 +153,9 @@ pub struct Batch {
     pub future_features: Vec<f32>,
     /// (tokens, feat_dim) of `future_features`
     pub feature_shape: (usize, usize),
-    /// [B, tokens, feat_dim] f32: cached features of the current frame (empty unless every source has
-    /// `cache_current`; `images` is then empty and height/width are 0, unless `current_pixels`)
+    /// [B, cameras · tokens, feat_dim] f32: cached features of the current frame, camera after camera (empty
+    /// unless every source has `cache_current`; `images` is then empty and height/width are 0, unless
+    /// `current_pixels`)
     pub image_features: Vec<f32>,
     /// [B, F]
     pub future_clamped: Vec<bool>,
@@ -213,6 +219,7 @@ impl Shared {
             if self.cfg.augment.enabled {
                 let d = self.cfg.augment.draw(&mut rng);
                 s.image = d.apply(&s.image);
+                s.extra_images = s.extra_images.iter().map(|f| d.apply(f)).collect();
                 if self.cfg.augment.apply_to_future {
                     s.future = s.future.iter().map(|f| d.apply(f)).collect();
                 }
@@ -225,6 +232,7 @@ impl Shared {
                 horizon: spec.horizon,
                 action_dim: s.action_dim,
                 num_future: spec.num_future,
+                cameras: 1 + spec.extra_image_keys.len(),
                 images: Vec::new(),
                 instructions: Vec::new(),
                 actions: Vec::new(),
@@ -263,7 +271,24 @@ impl Shared {
             }
             o.state.extend_from_slice(&s.state);
             o.state_target.extend_from_slice(&s.state_target);
+            if 1 + spec.extra_image_keys.len() != o.cameras {
+                return Err(input_err(format!(
+                    "{}: {} cameras (image_key + extra_image_keys), the batch's {}",
+                    src.name,
+                    1 + spec.extra_image_keys.len(),
+                    o.cameras
+                )));
+            }
             o.images.extend_from_slice(&s.image.data);
+            for f in &s.extra_images {
+                if (f.height, f.width) != (o.height, o.width) {
+                    return Err(input_err(format!(
+                        "{}: cameras differ in image size: set sample.image_size",
+                        src.name
+                    )));
+                }
+                o.images.extend_from_slice(&f.data);
+            }
             o.instructions.push(s.instruction);
             o.actions.extend_from_slice(&s.actions);
             o.action_mask.extend_from_slice(&s.action_mask);
@@ -277,6 +302,23 @@ impl Shared {
                     if src.cache_current {
                         let v = if src.draw_views && c.meta.views() > 1 { rng.gen_range(0..c.meta.views()) } else { 0 };
                         c.extend_view(from + t, v, &mut o.image_features);
+                        if src.extra_caches.len() != spec.extra_image_keys.len() {
+                            return Err(input_err(format!(
+                                "{}: {} extra cameras but {} of their feature caches",
+                                src.name,
+                                spec.extra_image_keys.len(),
+                                src.extra_caches.len()
+                            )));
+                        }
+                        for e in &src.extra_caches {
+                            if (e.meta.tokens, e.meta.dim) != o.feature_shape {
+                                return Err(input_err(format!(
+                                    "{}: the cameras' cached features differ in shape",
+                                    src.name
+                                )));
+                            }
+                            e.extend_frame(from + t, &mut o.image_features);
+                        }
                     }
                     for &i in &s.future_frame_idx {
                         c.extend_frame(from + i, &mut o.future_features);
@@ -408,6 +450,7 @@ impl Loader {
                 transform: d.action_transform.clone(),
                 stats,
                 cache: None,
+                extra_caches: Vec::new(),
                 frames: None,
                 cache_current: false,
                 draw_views: false,

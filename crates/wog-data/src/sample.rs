@@ -20,8 +20,11 @@ pub struct SampleSpec {
     pub num_future: usize,
     /// Steps between future frames (4): frames t+4, t+8, t+12, t+16.
     pub future_stride: usize,
-    /// Visual feature used as the camera image.
+    /// Visual feature used as the camera image (the main camera: the future frames are its frames).
     pub image_key: String,
+    /// Further cameras of the current frame, in this order (e.g. `["observation.images.wrist"]`), for a VLM that
+    /// reads several (`vlm.cameras` = 1 + their number). Only the current frame is read from them.
+    pub extra_image_keys: Vec<String>,
     /// Numeric feature used as the action.
     pub action_key: String,
     /// Resize every image to [height, width] (None: keep the dataset's size).
@@ -57,6 +60,7 @@ impl Default for SampleSpec {
             num_future: 4,
             future_stride: 4,
             image_key: "observation.image".into(),
+            extra_image_keys: Vec::new(),
             action_key: "action".into(),
             image_size: None,
             norm: NormMode::BoundsQ99,
@@ -78,6 +82,8 @@ pub struct Sample {
     pub t: usize,
     /// Current frame [H, W, 3] u8 (0x0 when `decode_current` is off).
     pub image: Image,
+    /// [extra_image_keys] the further cameras' current frames (empty when `decode_current` is off).
+    pub extra_images: Vec<Image>,
     pub instruction: String,
     /// [horizon, action_dim], normalised (zeros when `has_actions` is false).
     pub actions: Vec<f32>,
@@ -169,6 +175,12 @@ pub fn build_sample(
         let image = if spec.decode_current { fit(it.next().expect("asked for t")) } else { empty() };
         (image, it.map(fit).collect())
     };
+    let extra_images = if spec.decode_current {
+        let one = |k: &String| Ok(fit(&ds.frames_for(episode, k, &[t])?.remove(0)));
+        spec.extra_image_keys.iter().map(one).collect::<Result<Vec<_>>>()?
+    } else {
+        Vec::new()
+    };
     let instruction = ds.instruction(episode, t)?.to_string();
     let (actions, action_mask, action_dim) = if has_actions {
         let col = ds.column(&spec.action_key).ok_or_else(|| {
@@ -223,6 +235,7 @@ pub fn build_sample(
         episode,
         t,
         image,
+        extra_images,
         instruction,
         actions,
         action_dim,

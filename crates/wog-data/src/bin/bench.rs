@@ -178,6 +178,7 @@ fn main() -> wog_data::Result<()> {
             transform: ActionTransform::Identity,
             stats,
             cache,
+            extra_caches: Vec::new(),
             frames: None,
             cache_current: false,
             draw_views: false,

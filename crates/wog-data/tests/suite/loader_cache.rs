@@ -17,6 +17,7 @@ fn source(ds: Arc<LeRobotDataset>, cache: Option<Arc<FeatureCache>>) -> Source {
         transform: ActionTransform::Identity,
         stats,
         cache,
+        extra_caches: Vec::new(),
         frames: None,
         cache_current: false,
         draw_views: false,
@@ -346,4 +347,64 @@ fn task_weights_set_each_tasks_share_of_the_draws() {
     assert!(e.contains("task c") && e.contains("task a"), "{e}");
     assert!(share_of_a("\"task a\" = -1.0", None).is_err());
     assert!(share_of_a("\"task a\" = 0.0, \"task b\" = 0.0", None).is_err());
+}
+
+/// A second camera (`extra_image_keys`): decoded, each sample's frames follow one another (main camera first);
+/// from the caches, each sample's features are the main camera's then the wrist's, both of frame t, and the future
+/// frames stay the main camera's. A missing camera cache is an error, not a silent single camera.
+#[test]
+fn a_second_camera_follows_the_first_decoded_and_cached() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    let mut feats = features();
+    let wrist = "observation.images.wrist";
+    feats.0.push((wrist.into(), feats.0[0].1.clone()));
+    let mut w = wog_data::LeRobotWriter::create(&root, feats, 10, wog_data::lerobot::ImageStorage::Png).unwrap();
+    let mirror = |img: Image| Image::new(H, W, img.data.iter().map(|v| 255 - v).collect()).unwrap();
+    for (e, len) in [9usize, 7].into_iter().enumerate() {
+        for i in 0..len {
+            w.add_frame(
+                &[("action", &action(e, i))],
+                &[("observation.image", &picture(e, i)), (wrist, &mirror(picture(e, i)))],
+            )
+            .unwrap();
+        }
+        w.save_episode("task a").unwrap();
+    }
+    w.finalize().unwrap();
+    let ds = Arc::new(LeRobotDataset::open(&root).unwrap());
+    let spec = SampleSpec { extra_image_keys: vec![wrist.into()], ..SampleSpec::default() };
+    let cfg = LoaderConfig { batch_size: 3, workers: 1, seed: 2, ..Default::default() };
+    let two = Source { spec: spec.clone(), ..source(ds.clone(), None) };
+    let b = Loader::new(vec![two], vec![1.0], cfg.clone()).unwrap().next_batch().unwrap();
+    assert_eq!((b.cameras, b.images.len()), (2, 3 * 2 * H * W * 3));
+    let frame = H * W * 3;
+    let (ep, t) = b.positions[1];
+    assert_eq!(&b.images[2 * frame..3 * frame], &picture(ep, t).data[..], "sample 1, camera 0");
+    assert_eq!(&b.images[3 * frame..4 * frame], &mirror(picture(ep, t)).data[..], "sample 1, camera 1");
+
+    let base = FeatureCache::default_dir(&ds, "toy", "abc123");
+    let build = |dir: &std::path::Path, key: &str| {
+        let mut enc = encoder;
+        FeatureCache::open_or_build(dir, &ds, key, "toy", "abc123", (2, 3), 4, None, &mut enc, None).unwrap().0
+    };
+    let main = Arc::new(build(&base, "observation.image"));
+    let cam = FeatureCache::camera_dir(&base, wrist);
+    assert_eq!(cam.file_name().unwrap().to_string_lossy(), format!("toy-abc123@{wrist}"));
+    let cur = Source { spec: spec.clone(), cache_current: true, ..source(ds.clone(), Some(main.clone())) };
+    let e = Loader::new(vec![cur.clone()], vec![1.0], cfg.clone()).unwrap().next_batch().unwrap_err().to_string();
+    assert!(e.contains("extra cameras"), "{e}");
+    let with = Source { extra_caches: vec![Arc::new(build(&cam, wrist))], ..cur };
+    let bc = Loader::new(vec![with], vec![1.0], cfg).unwrap().next_batch().unwrap();
+    assert!(bc.images.is_empty());
+    assert_eq!(bc.image_features.len(), 3 * 2 * 6, "[3 samples, 2 cameras x 2 tokens, 3 dims]");
+    let (ep, t) = bc.positions[2];
+    let want = [encoder(&[picture(ep, t)]).unwrap(), encoder(&[mirror(picture(ep, t))]).unwrap()].concat();
+    for (a, w) in bc.image_features[24..36].iter().zip(&want) {
+        assert!((a - w).abs() <= w.abs() * 1e-3 + 1e-3, "sample 2's features, camera after camera: {a} vs {w}");
+    }
+    let idx = (t + 4).min(ds.episode(ep).length - 1);
+    let fut = encoder(&[picture(ep, idx)]).unwrap();
+    let got = &bc.future_features[2 * 4 * 6..2 * 4 * 6 + 6];
+    assert!(got.iter().zip(&fut).all(|(a, w)| (a - w).abs() <= w.abs() * 1e-3 + 1e-3), "future: the main camera");
 }
