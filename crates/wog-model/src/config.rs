@@ -78,6 +78,15 @@ pub struct VlmConfig {
     /// paper's VLM): the pretrained towers alone.
     #[serde(default)]
     pub keypoints: Option<KeypointConfig>,
+    /// Cameras of the current frame the VLM reads (1: the paper's single image). Each goes through the same
+    /// towers and pooling, and their image tokens follow one another in the prompt (camera 0 first); the data
+    /// names the others in `data.sample.extra_image_keys`, a server takes the second as `observation/wrist_image`.
+    #[serde(default = "one")]
+    pub cameras: i64,
+}
+
+fn one() -> i64 {
+    1
 }
 
 /// The keypoint tower: convolutions (ReLU between them) → a 1×1 convolution to `keypoints` maps → spatial

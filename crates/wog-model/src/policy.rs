@@ -24,9 +24,10 @@ pub enum FutureInput {
 /// One training batch, already on the policy's device.
 #[derive(Debug)]
 pub struct PolicyBatch {
-    /// [b, 3, H, W] float in [0, 1]: the current frames (may be [b, 3, 0, 0] when `vision_features` is given).
+    /// [b, 3, H, W] float in [0, 1]: the current frames (may be [b, 3, 0, 0] when `vision_features` is given);
+    /// [b, cameras, 3, H, W] for a VLM of several cameras (`vlm.cameras`).
     pub images: Tensor,
-    /// [b, tokens, dim]: the VLM tower's features of the current frames, precomputed by its frozen
+    /// [b, cameras · tokens, dim]: the VLM tower's features of the current frames, precomputed by its frozen
     /// encoder (the feature cache); used instead of `images` (see [`Policy::check_cached_vision`]).
     pub vision_features: Option<Tensor>,
     /// [b, head.state_dim]: the normalised state input, for a head configured with `state_dim`.
@@ -119,11 +120,13 @@ impl Policy {
         let s = self.cfg.vlm.image_size;
         let b = batch.actions.size().first().copied().unwrap_or(0);
         let h = &self.cfg.head;
+        let c = self.vlm.cameras();
         match &batch.vision_features {
-            None => wog_nn::check_shape("batch.images", &batch.images, &[b, 3, s, s]).map_err(input)?,
+            None if c == 1 => wog_nn::check_shape("batch.images", &batch.images, &[b, 3, s, s]).map_err(input)?,
+            None => wog_nn::check_shape("batch.images", &batch.images, &[b, c, 3, s, s]).map_err(input)?,
             Some(f) => {
                 let (p, d) = (self.vlm.num_image_tokens(), self.vlm.vision_dim());
-                wog_nn::check_shape("batch.vision_features", f, &[b, p, d]).map_err(input)?;
+                wog_nn::check_shape("batch.vision_features", f, &[b, c * p, d]).map_err(input)?;
                 if self.vlm.keypoints.is_some() {
                     wog_nn::check_shape("batch.images (vlm.keypoints reads them)", &batch.images, &[b, 3, s, s])
                         .map_err(input)?;
@@ -191,6 +194,10 @@ impl Policy {
     pub fn future_features(&self, batch: &PolicyBatch) -> Result<Vec<Tensor>> {
         match &batch.future {
             Some(FutureInput::Features(f)) => Ok(f.iter().map(|t| t.to_device(self.device())).collect()),
+            // The future frames are the main camera's; so is the current frame a VAE encoder gets first.
+            Some(FutureInput::Frames(frames)) if self.vlm.cameras() > 1 => {
+                self.frozen.features(&batch.images.select(1, 0), frames)
+            }
             Some(FutureInput::Frames(frames)) => self.frozen.features(&batch.images, frames),
             None => Err(PolicyError::Input(
                 "batch.future: this objective needs the future frames or their cached features".into(),
@@ -328,8 +335,27 @@ impl Policy {
         Ok((cos, sums))
     }
 
-    /// Converts uint8 images [b, H, W, 3] (or one [H, W, 3]) to [b, 3, H, W] in [0, 1], checking the size.
+    /// Converts uint8 images [b, H, W, 3] (or one [H, W, 3]) to [b, 3, H, W] in [0, 1], checking the size; for a
+    /// VLM of c > 1 cameras, [b, c, H, W, 3] (or one [c, H, W, 3]) to [b, c, 3, H, W].
     pub fn prepare_images(&self, images: &Tensor) -> Result<Tensor> {
+        let c = self.vlm.cameras();
+        if c == 1 {
+            return self.prepare_frames(images);
+        }
+        let images = if images.dim() == 4 { images.unsqueeze(0) } else { images.shallow_clone() };
+        let s = images.size();
+        if s.len() != 5 || s[1] != c {
+            return Err(PolicyError::Input(format!(
+                "image: got {s:?}, expected [b, {c}, H, W, 3] (vlm.cameras = {c})"
+            )));
+        }
+        let frames = self.prepare_frames(&images.flatten(0, 1))?;
+        Ok(frames.view([s[0], c, 3, s[2], s[3]]))
+    }
+
+    /// Converts single uint8 frames [n, H, W, 3] (or one [H, W, 3]), whatever camera they come from, to [n, 3, H, W]
+    /// in [0, 1], checking the size: what the towers take ([`crate::vlm::Vlm::tower_features`]).
+    pub fn prepare_frames(&self, images: &Tensor) -> Result<Tensor> {
         let images = if images.dim() == 3 { images.unsqueeze(0) } else { images.shallow_clone() };
         let s = self.cfg.vlm.image_size;
         wog_nn::check_shape("image", &images, &[-1, s, s, 3]).map_err(input)?;
@@ -339,7 +365,7 @@ impl Policy {
         Ok(images.to_device(self.device()).permute([0, 3, 1, 2]).to_kind(Kind::Float) / 255.0)
     }
 
-    /// Acts from the current frame only: uint8 [H, W, 3] image + instruction -> [horizon, action_dim]
+    /// Acts from the current frame only: uint8 [H, W, 3] image ([c, H, W, 3] with `vlm.cameras` = c) + instruction -> [horizon, action_dim]
     /// normalised actions (un-normalise with the checkpoint's stats). Nothing about the future can be passed.
     pub fn act(&self, image: &Tensor, instruction: &str) -> Result<Tensor> {
         Ok(self.act_batch(image, None, &[instruction.to_string()])?.squeeze_dim(0))
@@ -499,7 +525,10 @@ pub fn count_params(cfg: &PolicyConfig) -> Result<ParamCount> {
     let lm_cfg = encoders::lm_config(&cfg.vlm.lm)?;
     let d = lm_cfg.hidden_size;
     let image_tokens = match cfg.vlm.vision.first() {
-        Some(s) => crate::vlm::lm_image_tokens(encoders::encoder_shape(s, cfg.vlm.image_size)?.1, cfg.vlm.vision_pool),
+        Some(s) => {
+            cfg.vlm.cameras
+                * crate::vlm::lm_image_tokens(encoders::encoder_shape(s, cfg.vlm.image_size)?.1, cfg.vlm.vision_pool)
+        }
         None => 0,
     };
     let mut dims = Vec::new();

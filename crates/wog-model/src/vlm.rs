@@ -166,6 +166,12 @@ impl Vlm {
                 lm_cfg.vocab_size
             )));
         }
+        if cfg.cameras < 1 || (cfg.cameras > 1 && cfg.keypoints.is_some()) {
+            return Err(PolicyError::Config(format!(
+                "vlm.cameras = {}: give 1 or more (and 1 with vlm.keypoints, whose tower reads one camera)",
+                cfg.cameras
+            )));
+        }
         let keypoints = match &cfg.keypoints {
             Some(k) => Some(KeypointTower::new(&vs / "keypoint_tower", k, d)?),
             None => None,
@@ -182,14 +188,19 @@ impl Vlm {
         })
     }
 
-    /// Number of patch tokens the towers give (before `vision_pool`).
+    /// Number of patch tokens the towers give for one camera's image (before `vision_pool`).
     pub fn num_image_tokens(&self) -> i64 {
         self.vision[0].num_tokens(self.cfg.image_size, self.cfg.image_size)
     }
 
-    /// Number of image tokens the LM sees (after `vision_pool`).
+    /// Cameras of the current frame (`vlm.cameras`).
+    pub fn cameras(&self) -> i64 {
+        self.cfg.cameras
+    }
+
+    /// Number of image tokens the LM sees, every camera's (after `vision_pool`).
     pub fn num_lm_image_tokens(&self) -> i64 {
-        lm_image_tokens(self.num_image_tokens(), self.cfg.vision_pool)
+        self.cfg.cameras * lm_image_tokens(self.num_image_tokens(), self.cfg.vision_pool)
     }
 
     /// Width of the fused tower features the projector takes.
@@ -212,8 +223,26 @@ impl Vlm {
         Ok(ids)
     }
 
-    /// Patch features of all towers, fused on channels. images [b, 3, H, W] in [0, 1] -> [b, p, Σ dim]
+    /// Patch features of every camera, camera after camera: images [b, 3, H, W] in [0, 1] (one camera) or
+    /// [b, c, 3, H, W] (`vlm.cameras` = c) -> [b, c·p, Σ dim].
     pub fn vision_features(&self, images: &Tensor) -> Result<Tensor> {
+        let (c, s) = (self.cfg.cameras, images.size());
+        match s.len() {
+            4 if c == 1 => self.tower_features(images),
+            5 if s[1] == c => {
+                let f = self.tower_features(&images.flatten(0, 1))?;
+                let (p, d) = (f.size()[1], f.size()[2]);
+                Ok(f.view([s[0], c * p, d]))
+            }
+            _ => Err(PolicyError::Input(format!(
+                "images: got {s:?}, expected [b, {}3, H, W] (vlm.cameras = {c})",
+                if c == 1 { String::new() } else { format!("{c}, ") }
+            ))),
+        }
+    }
+
+    /// Patch features of all towers for single images, fused on channels: [n, 3, H, W] in [0, 1] -> [n, p, Σ dim].
+    pub fn tower_features(&self, images: &Tensor) -> Result<Tensor> {
         let feats: Vec<Tensor> = self.vision.iter().map(|v| v.encode(images)).collect();
         let p = feats[0].size()[1];
         if let Some(bad) = feats.iter().find(|f| f.size()[1] != p) {
@@ -225,14 +254,18 @@ impl Vlm {
         Ok(Tensor::cat(&feats, -1))
     }
 
-    /// images [b, 3, H, W] in [0, 1], one instruction per image -> z and the last-k hidden states.
+    /// images [b, 3, H, W] in [0, 1] (with `vlm.cameras` = c > 1: [b, c, 3, H, W]), one instruction per row
+    /// -> z and the last-k hidden states.
     pub fn forward(&self, images: &Tensor, instructions: &[String], last_k: i64) -> Result<VlmOutput> {
-        self.forward_features(&self.vision_features(images)?, Some(images), instructions, last_k)
+        // The keypoint tower (one camera only) reads the pixels too.
+        let pixels = (self.cfg.cameras == 1).then_some(images);
+        self.forward_features(&self.vision_features(images)?, pixels, instructions, last_k)
     }
 
     /// The same from the towers' patch features (e.g. a frozen tower's, read from the feature cache):
-    /// features [b, p, Σ dim] -> z and the last-k hidden states. `pixels` [b, 3, H, W] in [0, 1]: the
-    /// frames themselves, which the keypoint tower reads (needed exactly when `vlm.keypoints` is set).
+    /// features [b, c·p, Σ dim] (c = `vlm.cameras`, camera after camera) -> z and the last-k hidden states.
+    /// `pixels` [b, 3, H, W] in [0, 1]: the frames themselves, which the keypoint tower reads (needed exactly when
+    /// `vlm.keypoints` is set).
     pub fn forward_features(
         &self,
         features: &Tensor,
@@ -247,10 +280,20 @@ impl Vlm {
                 instructions.len()
             )));
         }
+        let c = self.cfg.cameras;
+        let fs = features.size();
+        // Each camera's grid is pooled on its own: [b, c·p, d] -> [b·c, p, d] -> [b·c, p', d] -> [b, c·p', d].
+        if fs.len() != 3 || fs[1] % c != 0 {
+            return Err(PolicyError::Input(format!(
+                "vision features: got {fs:?}, expected [b, {c}·tokens, dim] (vlm.cameras = {c})"
+            )));
+        }
+        let grids = features.reshape([fs[0] * c, fs[1] / c, fs[2]]);
         let features = match self.cfg.vision_pool {
-            Some(g) => wog_nn::layers::pool_token_grid(features, g)?,
-            None => features.shallow_clone(),
+            Some(g) => wog_nn::layers::pool_token_grid(&grids, g)?,
+            None => grids,
         };
+        let features = features.reshape([b, -1, fs[2]]);
         let img = self.projector.forward(&features);
         let p = img.size()[1];
         // The keypoint tokens follow the image tokens; `image` below stays the towers' positions.

@@ -187,6 +187,7 @@ pub fn openvla_vlm_config(path: &std::path::Path) -> Result<VlmConfig> {
         max_text_tokens: crate::config::default_max_text(),
         vision_pool: None,
         keypoints: None,
+        cameras: 1,
     })
 }
 
