@@ -98,6 +98,9 @@ enum Cmd {
         checkpoint: PathBuf,
         #[arg(long)]
         image: PathBuf,
+        /// The second camera's image, for a model of two cameras (`vlm.cameras = 2`; `observation/wrist_image`).
+        #[arg(long)]
+        wrist_image: Option<PathBuf>,
         #[arg(long)]
         prompt: String,
         /// Resize the image to the model's input size instead of refusing another size.
@@ -129,6 +132,9 @@ enum Cmd {
         every: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// The further cameras of a policy of several (`vlm.cameras`), as it was trained (repeat for more).
+        #[arg(long = "extra-image-key")]
+        extra_image_keys: Vec<String>,
         /// Also write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -194,6 +200,9 @@ enum CacheCmd {
         seed: u64,
         #[arg(long, default_value = "observation.image")]
         image_key: String,
+        /// A further camera to cache beside --image-key, for a model with `vlm.cameras` > 1 (repeat for more).
+        #[arg(long = "extra-image-key")]
+        extra_image_keys: Vec<String>,
         #[arg(long, default_value_t = 16)]
         batch: usize,
         #[arg(long, default_value = "cpu")]
@@ -291,14 +300,15 @@ fn run(cli: Cli) -> Result<()> {
                 checkpoint: checkpoint.as_deref(),
             })
         }
-        Cmd::Act { checkpoint, image, prompt, resize, device, dtype, seed } => {
-            serve::act(&checkpoint, &image, &prompt, resize, &device, &dtype, seed)
+        Cmd::Act { checkpoint, image, wrist_image, prompt, resize, device, dtype, seed } => {
+            serve::act(&checkpoint, &image, wrist_image.as_deref(), &prompt, resize, &device, &dtype, seed)
         }
         Cmd::Serve(args) => serve::run(args),
-        Cmd::Probe { checkpoint, dataset, every, seed, json } => {
+        Cmd::Probe { checkpoint, dataset, every, seed, extra_image_keys, json } => {
             let policy = wog_policy::TrainedPolicy::load(&checkpoint, "cpu", "f32")?;
             let targets = wog_train::probe::metaworld_targets();
-            let r = wog_train::probe::run(&policy.model(), policy.norm(), &dataset, &targets, every, seed)?;
+            let model = policy.model();
+            let r = wog_train::probe::run(&model, policy.norm(), &dataset, &extra_image_keys, &targets, every, seed)?;
             print!("{}", wog_train::probe::markdown(&r));
             if let Some(p) = json {
                 std::fs::write(&p, serde_json::to_string_pretty(&r)?)?;
@@ -313,18 +323,20 @@ fn run(cli: Cli) -> Result<()> {
         }),
         Cmd::Dataset { cmd: DatasetCmd::Info { path, json } } => dataset::info(&path, json),
         Cmd::Dataset { cmd: DatasetCmd::Stats { path } } => dataset::stats(&path),
-        Cmd::Cache { cmd: CacheCmd::Build { dataset, model, seed, image_key, batch, device, views, train_config } } => {
-            dataset::cache_build(dataset::CacheArgs {
-                dataset: &dataset,
-                model: &model,
-                seed,
-                image_key: &image_key,
-                batch,
-                device: &device,
-                views,
-                train_config: train_config.as_deref(),
-            })
-        }
+        Cmd::Cache {
+            cmd:
+                CacheCmd::Build { dataset, model, seed, image_key, extra_image_keys, batch, device, views, train_config },
+        } => dataset::cache_build(dataset::CacheArgs {
+            dataset: &dataset,
+            model: &model,
+            seed,
+            image_key: &image_key,
+            extra_image_keys: &extra_image_keys,
+            batch,
+            device: &device,
+            views,
+            train_config: train_config.as_deref(),
+        }),
         Cmd::Launch { nproc, args } => launch::run(nproc, &args),
     }
 }

@@ -109,9 +109,11 @@ fn tokio_rt(threads: usize) -> Result<tokio::runtime::Runtime> {
 /// `wog act`: one chunk for one image file, printed as JSON, through the same backend as the server, so it is
 /// un-normalised exactly as the server's replies (`"normalised": true` only when the checkpoint has no
 /// `norm_stats.json`).
+#[allow(clippy::too_many_arguments)]
 pub fn act(
     checkpoint: &Path,
     image: &Path,
+    wrist_image: Option<&Path>,
     prompt: &str,
     resize: bool,
     device: &str,
@@ -121,21 +123,28 @@ pub fn act(
     let backend = TrainedPolicy::load(checkpoint, device, dtype)
         .with_context(|| format!("{}: cannot load the checkpoint", checkpoint.display()))?;
     let s = backend.image_size();
-    let img = ImageU8::load(image).map_err(anyhow::Error::msg)?;
-    let img = if img.height != s || img.width != s {
+    let load = |path: &Path| -> Result<ImageU8> {
+        let img = ImageU8::load(path).map_err(anyhow::Error::msg)?;
+        if img.height == s && img.width == s {
+            return Ok(img);
+        }
         if !resize {
             bail!(
                 "{}: image is {}x{}, the model expects {s}x{s} (pass --resize to resize it)",
-                image.display(),
+                path.display(),
                 img.width,
                 img.height
             );
         }
-        img.resize_with_pad(s, s)
-    } else {
-        img
+        Ok(img.resize_with_pad(s, s))
     };
-    let obs = Observation { image: img, wrist_image: None, state: None, prompt: prompt.to_string(), noise_seed: seed };
+    let obs = Observation {
+        image: load(image)?,
+        wrist_image: wrist_image.map(load).transpose()?,
+        state: None,
+        prompt: prompt.to_string(),
+        noise_seed: seed,
+    };
     let chunk = backend.act(&obs)?;
     let rows: Vec<&[f32]> = (0..chunk.horizon).map(|t| chunk.row(t)).collect();
     println!("{}", serde_json::to_string(&serde_json::json!({ "actions": rows, "normalised": backend.normalised() }))?);

@@ -59,8 +59,8 @@ pub fn calibrate(policy: &Policy, images: &Tensor, batch: i64, source: &str) -> 
         let mut i = 0;
         while i < n {
             let m = batch.max(1).min(n - i);
-            let px = policy.prepare_images(&images.narrow(0, i, m))?;
-            let _ = policy.vlm.vision_features(&px)?;
+            let px = policy.prepare_frames(&images.narrow(0, i, m))?;
+            let _ = policy.vlm.tower_features(&px)?;
             i += m;
         }
         Ok(())
@@ -165,11 +165,11 @@ pub fn dataset_frames(root: &Path, image_key: Option<&str>, frames: usize, size:
 /// mean cosine per token). Switches the layers to int8 at `cal` for the comparison and leaves them so.
 pub fn feature_error(policy: &Policy, cal: &Int8Calibration, images: &Tensor) -> Result<(f64, f64)> {
     let _g = wog_nn::no_grad_guard();
-    let px = policy.prepare_images(images)?;
+    let px = policy.prepare_frames(images)?;
     quantisable_linears(policy).iter().for_each(|(_, l)| l.clear_int8());
-    let want = policy.vlm.vision_features(&px)?;
+    let want = policy.vlm.tower_features(&px)?;
     apply(policy, cal)?;
-    let got = policy.vlm.vision_features(&px)?;
+    let got = policy.vlm.tower_features(&px)?;
     let rel = (&got - &want).norm().double_value(&[]) / want.norm().double_value(&[]).max(1e-12);
     let cos = Tensor::cosine_similarity(&got, &want, -1, 1e-8).mean(Kind::Float).double_value(&[]);
     Ok((rel, cos))

@@ -94,6 +94,8 @@ pub struct TrainedPolicy {
     policy: Mutex<Policy>,
     norm: Option<ActionNorm>,
     meta: ServerMetadata,
+    /// Cameras the model reads (`vlm.cameras`): 1, or 2 with `observation/wrist_image` as the second.
+    cameras: usize,
     /// Compute dtype: f32, or bf16 by libtorch's autocast from the f32 weights (as `run.dtype` trains).
     compute: Kind,
     /// Forward passes run and observations answered.
@@ -158,9 +160,21 @@ impl TrainedPolicy {
             norm_key: norm.as_ref().map(|n| n.dataset.clone()),
             image_size: Some((s, s)),
             state_dim: policy.cfg.head.state_dim.map(|d| d as usize),
-            extras: vec![],
+            // A model of two cameras also needs observation/wrist_image: say which it reads.
+            extras: match policy.cfg.vlm.cameras {
+                1 => vec![],
+                _ => vec![(
+                    "image_keys".into(),
+                    wog_serve::protocol::MetaValue::List(
+                        [wog_serve::protocol::KEY_IMAGE, wog_serve::protocol::KEY_WRIST]
+                            .map(|k| wog_serve::protocol::MetaValue::Str(k.into()))
+                            .into(),
+                    ),
+                )],
+            },
         };
-        Self { policy: Mutex::new(policy), norm, meta, compute: Kind::Float, calls: 0.into(), rows: 0.into() }
+        let cameras = policy.cfg.vlm.cameras.max(1) as usize;
+        Self { policy: Mutex::new(policy), norm, meta, cameras, compute: Kind::Float, calls: 0.into(), rows: 0.into() }
     }
 
     /// Acts in `kind` (f32, or bf16 by autocast).
@@ -213,20 +227,37 @@ impl TrainedPolicy {
     pub fn act_batch(&self, obs: &[Observation]) -> Result<Vec<ActionChunk>> {
         let s = self.image_size();
         let bad = |index: usize, msg: String| PolicyError::Observation { index, msg };
-        let mut pixels = Vec::with_capacity(obs.len() * s * s * 3);
+        let cameras = self.cameras;
+        let mut pixels = Vec::with_capacity(obs.len() * cameras * s * s * 3);
         for (i, o) in obs.iter().enumerate() {
-            if o.image.height != s || o.image.width != s {
-                return Err(bad(
-                    i,
-                    format!("image is {}x{}, the model expects {s}x{s}", o.image.height, o.image.width),
-                ));
+            // Camera 0 is observation/image; camera 1 (a model of two cameras) observation/wrist_image.
+            let wrist = match (cameras, &o.wrist_image) {
+                (1, _) => None,
+                (2, Some(w)) => Some(w),
+                (2, None) => {
+                    return Err(bad(i, "this model reads two cameras: observation/wrist_image is missing".into()))
+                }
+                (c, _) => {
+                    return Err(bad(i, format!("this model reads {c} cameras; an observation carries two at most")))
+                }
+            };
+            for (key, img) in std::iter::once(("image", &o.image)).chain(wrist.map(|w| ("wrist_image", w))) {
+                if img.height != s || img.width != s {
+                    return Err(bad(
+                        i,
+                        format!("observation/{key} is {}x{}, the model expects {s}x{s}", img.height, img.width),
+                    ));
+                }
+                pixels.extend_from_slice(&img.data);
             }
-            pixels.extend_from_slice(&o.image.data);
         }
         let prompts: Vec<String> = obs.iter().map(|o| o.prompt.clone()).collect();
         let seeds: Vec<u64> = obs.iter().map(|o| o.noise_seed.unwrap_or_else(default_seed)).collect();
         let (h, d) = (self.meta.action_horizon, self.meta.action_dim);
-        let images = Tensor::from_slice(&pixels).view([obs.len() as i64, s as i64, s as i64, 3]);
+        let images = match cameras {
+            1 => Tensor::from_slice(&pixels).view([obs.len() as i64, s as i64, s as i64, 3]),
+            c => Tensor::from_slice(&pixels).view([obs.len() as i64, c as i64, s as i64, s as i64, 3]),
+        };
         let state = match self.meta.state_dim {
             None => None,
             Some(sd) => {

@@ -28,8 +28,9 @@ pub fn random_batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
     let s = cfg.vlm.image_size;
     let f = cfg.future.num_frames as i64;
     let opts = (Kind::Float, Device::Cpu);
+    let c = cfg.vlm.cameras;
     PolicyBatch {
-        images: Tensor::rand([b, 3, s, s], opts),
+        images: if c == 1 { Tensor::rand([b, 3, s, s], opts) } else { Tensor::rand([b, c, 3, s, s], opts) },
         vision_features: None,
         state: None,
         state_target: None,
@@ -41,11 +42,24 @@ pub fn random_batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
     }
 }
 
-/// The observation every chunk timing acts on: a fixed s×s pattern image and one instruction.
-fn bench_observation(s: usize) -> Result<Observation> {
+/// The observation every chunk timing acts on: a fixed s×s pattern image (and, for a model of two cameras, the same
+/// pattern mirrored as the wrist image) and one instruction.
+fn bench_observation(s: usize, cameras: i64) -> Result<Observation> {
     let pixels: Vec<u8> = (0..s * s * 3).map(|i| (i * 37 % 251) as u8).collect();
+    let wrist = (cameras > 1).then(|| ImageU8::new(s, s, pixels.iter().rev().copied().collect()));
     let image = ImageU8::new(s, s, pixels).map_err(TrainError::Config)?;
-    Ok(Observation::new(image, "pick up the red block and place it in the bowl"))
+    let mut obs = Observation::new(image, "pick up the red block and place it in the bowl");
+    obs.wrist_image = wrist.transpose().map_err(TrainError::Config)?;
+    Ok(obs)
+}
+
+/// The observation's cameras as the policy's uint8 input: [1, s, s, 3], or [1, 2, s, s, 3] with a wrist image.
+fn observation_pixels(obs: &Observation) -> Tensor {
+    let s = obs.image.height as i64;
+    match &obs.wrist_image {
+        None => Tensor::from_slice(&obs.image.data).view([1, s, s, 3]),
+        Some(w) => Tensor::from_slice(&[obs.image.data.as_slice(), w.data.as_slice()].concat()).view([1, 2, s, s, 3]),
+    }
 }
 
 /// Times `steps` training steps at batch `b` and `steps` chunks (after 2 warm-up calls each). `kind` is the
@@ -72,7 +86,7 @@ pub fn time_preset(cfg: &PolicyConfig, b: i64, steps: usize, kind: Kind) -> Resu
             train.push(t.elapsed().as_secs_f64() * 1e3);
         }
     }
-    let obs = bench_observation(cfg.vlm.image_size as usize)?;
+    let obs = bench_observation(cfg.vlm.image_size as usize, cfg.vlm.cameras)?;
     let trained = TrainedPolicy::from_policy(policy, None).with_compute(kind);
     let mut chunk = Vec::new();
     for i in 0..steps + 2 {
@@ -97,9 +111,9 @@ pub fn time_preset(cfg: &PolicyConfig, b: i64, steps: usize, kind: Kind) -> Resu
 pub fn chunk_breakdown(policy: Policy, reps: usize, kind: Kind) -> Result<Vec<(String, f64)>> {
     let cfg = policy.cfg.clone();
     let s = cfg.vlm.image_size as i64;
-    let obs = bench_observation(s as usize)?;
+    let obs = bench_observation(s as usize, cfg.vlm.cameras)?;
     let instruction = obs.prompt.clone();
-    let u8_image = Tensor::from_slice(&obs.image.data).view([1, s, s, 3]);
+    let u8_image = observation_pixels(&obs);
     let steps = cfg.head.sample_steps.max(1);
     let trained = TrainedPolicy::from_policy(policy, None).with_compute(kind);
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); 8 + steps];

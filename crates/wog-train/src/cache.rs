@@ -14,6 +14,8 @@ pub struct CacheArgs<'a> {
     pub model: &'a Path,
     pub seed: u64,
     pub image_key: &'a str,
+    /// Further cameras to cache beside `image_key` (a model with `vlm.cameras` > 1).
+    pub extra_image_keys: &'a [String],
     pub batch: usize,
     pub device: &'a str,
     /// Views of every frame (≥ 2: the frame and `views − 1` augmented copies, `wog_data::CacheViews`; 0 or 1: the
@@ -80,6 +82,7 @@ pub fn build(a: CacheArgs<'_>) -> Result<PathBuf> {
     let dir = wog_data::cli::cache_build(
         a.dataset,
         a.image_key,
+        a.extra_image_keys,
         &name,
         &hash,
         (tokens as usize, dim as usize),

@@ -23,9 +23,11 @@ pub struct HostBatch {
     pub batch: usize,
     pub height: usize,
     pub width: usize,
+    /// Cameras of the current frame (1 + the data's `extra_image_keys`).
+    pub cameras: usize,
     pub horizon: usize,
     pub action_dim: usize,
-    /// [b, H, W, 3] (empty, with H = W = 0, when `image_features` carries the current frame)
+    /// [b, cameras, H, W, 3] (empty, with H = W = 0, when `image_features` carries the current frame)
     pub images: Vec<u8>,
     pub instructions: Vec<String>,
     /// [b, horizon, action_dim], normalised.
@@ -38,7 +40,8 @@ pub struct HostBatch {
     pub future_frames: Option<HostFrames>,
     /// Cached frozen features of the future frames, instead.
     pub future_features: Option<HostFeatures>,
-    /// Cached frozen features of the current frame for the VLM's tower (`frames` = 1).
+    /// Cached frozen features of the current frame for the VLM's tower (`frames` = 1; `tokens`: every camera's,
+    /// camera after camera).
     pub image_features: Option<HostFeatures>,
     /// [b, state_dim]: the normalised state input (empty, state_dim 0, when the data names no `state_key`).
     pub state: Vec<f32>,
@@ -102,14 +105,16 @@ impl HostBatch {
         }
     }
 
-    /// Moves the batch to `device` as the policy's input; images become [b, 3, H, W] in [0, 1].
+    /// Moves the batch to `device` as the policy's input; images become [b, 3, H, W] in [0, 1] (one camera) or
+    /// [b, cameras, 3, H, W].
     pub fn to_policy_batch(&self, device: Device) -> PolicyBatch {
         let (b, h, w) = (self.batch as i64, self.height as i64, self.width as i64);
         let img = |data: &[u8], n: i64| {
             Tensor::from_slice(data).view([n, h, w, 3]).to_device(device).permute([0, 3, 1, 2]).to_kind(Kind::Float)
                 / 255.0
         };
-        let images = img(&self.images, b);
+        let c = self.cameras.max(1) as i64;
+        let images = if c > 1 { img(&self.images, b * c).view([b, c, 3, h, w]) } else { img(&self.images, b) };
         let future = match (&self.future_features, &self.future_frames) {
             (Some(x), _) => Some(FutureInput::Features(vec![Tensor::from_slice(&x.data)
                 .view([b, x.frames as i64, x.tokens as i64, x.dim as i64])

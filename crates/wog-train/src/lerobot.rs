@@ -212,8 +212,40 @@ fn attach_cache(
             ))
         })?;
         let draw_views = views.is_some();
+        let mut extra_caches = Vec::new();
+        if current {
+            for key in &s.spec.extra_image_keys {
+                if views.is_some() {
+                    return Err(TrainError::Config(format!(
+                        "data.cache_views: the cache of camera {key} holds the frames as recorded; augmented views are \
+                         for a single camera"
+                    )));
+                }
+                let cdir = wog_data::FeatureCache::camera_dir(&dir, key);
+                let c = wog_data::FeatureCache::open(&cdir, &s.dataset, encoder, hash, None)
+                    .and_then(|c| {
+                        if c.meta.image_key == *key {
+                            Ok(c)
+                        } else {
+                            Err(wog_data::DataError::StaleCache {
+                                path: cdir.clone(),
+                                reason: format!("holds camera {}, wanted {key}", c.meta.image_key),
+                            })
+                        }
+                    })
+                    .map_err(|e| {
+                        TrainError::Config(format!(
+                            "{e} — build it first: wog cache build --dataset {} --model <this run's model preset> \
+                             --extra-image-key {key}",
+                            s.dataset.root().display()
+                        ))
+                    })?;
+                extra_caches.push(Arc::new(c));
+            }
+        }
         sources.push(wog_data::Source {
             cache: Some(Arc::new(cache)),
+            extra_caches,
             cache_current: current,
             current_pixels,
             draw_views,
@@ -243,12 +275,17 @@ impl BatchSource for LerobotSource {
             dim,
             data: b.future_features,
         });
-        let image_features =
-            (!b.image_features.is_empty()).then(|| HostFeatures { frames: 1, tokens, dim, data: b.image_features });
+        let image_features = (!b.image_features.is_empty()).then(|| HostFeatures {
+            frames: 1,
+            tokens: b.cameras * tokens,
+            dim,
+            data: b.image_features,
+        });
         Ok(HostBatch {
             batch: n,
             height: b.height,
             width: b.width,
+            cameras: b.cameras,
             horizon: b.horizon,
             action_dim: b.action_dim,
             images: b.images,

@@ -37,7 +37,7 @@ pub fn metaworld_targets() -> Vec<Target> {
 #[derive(Debug, Clone, Serialize)]
 pub struct ProbeRow {
     /// What was regressed from: "constant", the cached tower features ("dino-mean", pooled to 3x3 / 5x5, "dino-all"
-    /// tokens), or "z".
+    /// tokens; with several cameras each camera's grid pooled on its own, and "dino-3x3 KEY" per camera), or "z".
     pub input: String,
     pub dim: usize,
     /// R² per target on the held-out half (1 = perfect, 0 = the fit half's mean, < 0 worse).
@@ -81,21 +81,43 @@ struct Frames {
 }
 
 /// Runs both diagnostics. `norm`: the checkpoint's action normalisation (needed for the action error);
-/// `every`: probe every n-th frame of each episode.
+/// `every`: probe every n-th frame of each episode; `extra_image_keys`: the further cameras of a policy of several
+/// (`vlm.cameras`, as it was trained: `data.sample.extra_image_keys`), read from their feature caches.
+#[allow(clippy::too_many_arguments)]
 pub fn run(
     policy: &Policy,
     norm: Option<&ActionNorm>,
     dataset: &Path,
+    extra_image_keys: &[String],
     targets: &[Target],
     every: usize,
     seed: u64,
 ) -> Result<ProbeReport> {
+    let cameras = policy.vlm.cameras();
+    if cameras != 1 + extra_image_keys.len() as i64 {
+        return Err(TrainError::Config(format!(
+            "probe: the policy reads {cameras} cameras; name the {} beside observation.image (--extra-image-key)",
+            cameras - 1
+        )));
+    }
     let ds = LeRobotDataset::open(dataset)?;
     let (enc, hash) = policy.frozen.cache_key().ok_or_else(|| {
         TrainError::Config("probe: the model's future branch has no single per-frame frozen encoder to cache".into())
     })?;
     let cache = FeatureCache::open(&FeatureCache::default_dir(&ds, &enc, &hash), &ds, &enc, &hash, None)
         .map_err(|e| TrainError::Config(format!("{e} — build it: wog cache build --dataset {}", dataset.display())))?;
+    let extra = extra_image_keys
+        .iter()
+        .map(|k| {
+            let dir = FeatureCache::camera_dir(&FeatureCache::default_dir(&ds, &enc, &hash), k);
+            FeatureCache::open(&dir, &ds, &enc, &hash, None).map_err(|e| {
+                TrainError::Config(format!(
+                    "{e} — build it: wog cache build --dataset {} --extra-image-key {k}",
+                    dataset.display()
+                ))
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
     let env_key = "observation.environment_state";
     let action_key = norm.map(|n| n.action_key.clone()).unwrap_or_else(|| "action".into());
     let horizon = policy.cfg.head.horizon as usize;
@@ -131,6 +153,9 @@ pub fn run(
         for t in (0..meta.length).step_by(every.max(1)) {
             fr.episode.push(ep);
             cache.extend_frame(meta.from + t, &mut fr.features);
+            for c in &extra {
+                c.extend_frame(meta.from + t, &mut fr.features);
+            }
             if let Some(k) = &image_key {
                 let im = ds.frame(ep, t, k)?;
                 fr.frame_hw = (im.height, im.width);
@@ -161,7 +186,7 @@ pub fn run(
     let _guard = wog_nn::no_grad_guard();
     let device = policy.device();
     let (p, d) = (policy.vlm.num_image_tokens(), policy.vlm.vision_dim());
-    let feats = Tensor::from_slice(&fr.features).view([n as i64, p, d]);
+    let feats = Tensor::from_slice(&fr.features).view([n as i64, cameras * p, d]);
     let env = Tensor::from_slice(&fr.env).view([n as i64, env_dim as i64]).to_kind(Kind::Double);
     // z and sampled chunks, in batches.
     let mut zs = Vec::new();
@@ -205,18 +230,32 @@ pub fn run(
     }
     let z = Tensor::cat(&zs, 0);
     let fit: Vec<bool> = fr.episode.iter().map(|&e| e % 2 == 0).collect();
-    let inputs: Vec<(&str, Tensor)> = vec![
-        ("constant", Tensor::zeros([n as i64, 0], (Kind::Double, wog_nn::Device::Cpu))),
-        ("dino-mean", feats.mean_dim(1, false, Kind::Double)),
-        ("dino-3x3", wog_nn::layers::pool_token_grid(&feats, 3)?.reshape([n as i64, -1]).to_kind(Kind::Double)),
-        ("dino-5x5", wog_nn::layers::pool_token_grid(&feats, 5)?.reshape([n as i64, -1]).to_kind(Kind::Double)),
-        ("dino-all", feats.reshape([n as i64, -1]).to_kind(Kind::Double)),
-        ("z", z),
+    // Each camera's grid pooled on its own, cameras side by side: [n, c·p, d] -> [n, c·g²·d].
+    let pooled = |f: &Tensor, g: i64| -> Result<Tensor> {
+        let c = f.size()[1] / p;
+        let grids = wog_nn::layers::pool_token_grid(&f.reshape([n as i64 * c, p, d]), g)?;
+        Ok(grids.reshape([n as i64, -1]).to_kind(Kind::Double))
+    };
+    let mut inputs: Vec<(String, Tensor)> = vec![
+        ("constant".into(), Tensor::zeros([n as i64, 0], (Kind::Double, wog_nn::Device::Cpu))),
+        ("dino-mean".into(), feats.view([n as i64, cameras, p, d]).mean_dim([1, 2].as_slice(), false, Kind::Double)),
+        ("dino-3x3".into(), pooled(&feats, 3)?),
+        ("dino-5x5".into(), pooled(&feats, 5)?),
+        ("dino-all".into(), feats.reshape([n as i64, -1]).to_kind(Kind::Double)),
     ];
+    if cameras > 1 {
+        // What each camera alone carries (camera 0 is observation.image, then the extra keys in order).
+        let main_key = wog_data::SampleSpec::default().image_key;
+        let names = std::iter::once(main_key.as_str()).chain(extra_image_keys.iter().map(String::as_str));
+        for (k, name) in names.enumerate() {
+            inputs.push((format!("dino-3x3 {name}"), pooled(&feats.narrow(1, k as i64 * p, p), 3)?));
+        }
+    }
+    inputs.push(("z".into(), z));
     let inputs = inputs
         .into_iter()
-        .chain((!kps.is_empty()).then(|| ("keypoints", Tensor::cat(&kps, 0))))
-        .chain((!decoded.is_empty()).then(|| ("state decoder", Tensor::cat(&decoded, 0))));
+        .chain((!kps.is_empty()).then(|| ("keypoints".to_string(), Tensor::cat(&kps, 0))))
+        .chain((!decoded.is_empty()).then(|| ("state decoder".to_string(), Tensor::cat(&decoded, 0))));
     let mut rows = Vec::new();
     for (name, x) in inputs {
         let mut r2 = Vec::new();
@@ -230,7 +269,7 @@ pub fn run(
             let y = env.narrow(1, t.from as i64, (t.to - t.from) as i64);
             r2.push((format!("{}, per task", t.name), ridge_r2_within(&x, &y, &fit, &fr.instructions, &fr.episode)?));
         }
-        rows.push(ProbeRow { input: name.into(), dim: x.size()[1] as usize, r2 });
+        rows.push(ProbeRow { input: name, dim: x.size()[1] as usize, r2 });
     }
     let actions = match norm {
         Some(norm) => {

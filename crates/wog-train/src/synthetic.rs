@@ -164,6 +164,7 @@ impl BatchSource for SyntheticSource {
             batch: size,
             height: c.image_size,
             width: c.image_size,
+            cameras: 1,
             horizon: c.horizon,
             action_dim: c.action_dim,
             images: Vec::with_capacity(size * c.image_size * c.image_size * 3),

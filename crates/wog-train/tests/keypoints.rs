@@ -23,6 +23,7 @@ fn a_keypoint_tower_trains_on_the_pixels_beside_cached_features_and_its_checkpoi
         model: &model,
         seed: 0,
         image_key: "observation.image",
+        extra_image_keys: &[],
         batch: 8,
         device: "cpu",
         views: 0,
