@@ -71,6 +71,8 @@ def run_policy_episode(env, client, instruction, layout, execute, send_env_state
                 "observation/state": np.asarray(obs, dtype=np.float32) if privileged else simlib.proprio(obs),
                 "prompt": instruction,
             }
+            if env.wrist is not None:
+                req["observation/wrist_image"] = env.render_wrist()
             if send_env_state:
                 req["observation/environment_state"] = np.asarray(obs, dtype=np.float32)
             t0 = time.perf_counter()
@@ -167,6 +169,8 @@ def main(argv=None) -> int:
                     help="the part of the camera frame the policy sees: the view its demonstrations were recorded with")
     ap.add_argument("--size", type=int, default=simlib.IMAGE_SIZE,
                     help="image side in px: the size its demonstrations were recorded at (default %(default)s)")
+    ap.add_argument("--wrist", action="store_true",
+                    help="also send the second camera (simlib.WRIST_CAMERA) as observation/wrist_image (gen_demos.py --wrist)")
     ap.add_argument("--shifts", default="none", help="comma list of conditions: none, lighting, table, camera, a+b, or 'all'")
     ap.add_argument("--lighting", action="store_true", help="add the lighting shift to every condition")
     ap.add_argument("--table-color", action="store_true", help="add the table/background colour shift to every condition")
@@ -223,7 +227,7 @@ def main(argv=None) -> int:
         cres = {"tasks": {}}
         for task, instruction in tasks:
             instruction = args.instruction if args.instruction is not None else instruction
-            env = simlib.EpisodeEnv(task, size=args.size, shift=shift, view_name=args.view)
+            env = simlib.EpisodeEnv(task, size=args.size, shift=shift, view_name=args.view, wrist=args.wrist)
             if args.max_steps is not None:
                 env.max_steps = min(env.max_steps, args.max_steps)
             results["max_steps"] = env.max_steps

@@ -18,6 +18,7 @@ which (seed, layout) every episode came from is recorded in expert_success.json.
 
 Dataset features (fps 80, Meta-World's control rate):
   observation.image               video 128x128x3 (--size), corner4 camera rotated 180 deg (--view: its window), no shadows
+  observation.images.wrist        video, with --wrist: the second camera (simlib.WRIST_CAMERA, fixed to the hand)
   observation.state               float32 [4]  hand xyz + gripper opening (obs[:4]) -- the policy input
   observation.environment_state   float32 [39] full Meta-World observation (privileged; analysis only)
   action                          float32 [4]  xyz delta + gripper effort, clipped to [-1, 1]
@@ -48,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 import sys
 import time
 import warnings
@@ -76,11 +78,13 @@ FEATURES = {
 }
 
 
-def features(action_free: bool, size: int = simlib.IMAGE_SIZE) -> dict:
+def features(action_free: bool, size: int = simlib.IMAGE_SIZE, wrist: bool = False) -> dict:
     """The dataset's features: all of FEATURES, or for action-free videos the image and the privileged state only;
-    the image `size` px square."""
+    the image `size` px square; with `wrist`, the second camera (simlib.WRIST_KEY) beside it."""
     out = {k: dict(v) for k, v in FEATURES.items() if not action_free or k not in ("action", "observation.state")}
     out["observation.image"]["shape"] = [size, size, 3]
+    if wrist:
+        out[simlib.WRIST_KEY] = dict(FEATURES["observation.image"], shape=[size, size, 3])
     return out
 
 
@@ -114,20 +118,24 @@ def run_expert_episode(env: simlib.EpisodeEnv, policy, layout, record: bool = Tr
 
     Returns {"success", "success_step" (steps up to and including the first success), "steps" (recorded),
     "start" [3] (the hand where recording began), and (if record) "images" [T,H,W,3] u8, "state" [T,4],
-    "env_state" [T,39], "action" [T,4] float32, "render_s"}.
+    "env_state" [T,39], "action" [T,4] float32, "render_s"; for an env with the second camera also
+    "wrist_images" [T,H,W,3] u8}.
     """
     img, obs = env.reset(layout)
     if start_jitter > 0:
         target = start_target(np.random.default_rng(rng_seed), obs[:3], start_jitter)
         obs = move_hand(env, obs, target, float(np.clip(policy.get_action(obs), -1.0, 1.0)[3]))
         img = env.render() if record else img
+    wrist = env.wrist is not None and record
     start = np.asarray(obs[:3], dtype=np.float32)
-    images, states, env_states, actions = [], [], [], []
+    images, wrist_images, states, env_states, actions = [], [], [], [], []
     success, success_step, render_s = False, 0, 0.0
     for _ in range(env.max_steps):
         a = np.clip(policy.get_action(obs), -1.0, 1.0).astype(np.float32)
         if record:
             images.append(img)
+            if wrist:
+                wrist_images.append(env.render_wrist())
             states.append(simlib.proprio(obs))
             env_states.append(np.asarray(obs, dtype=np.float32))
         actions.append(a)
@@ -149,6 +157,8 @@ def run_expert_episode(env: simlib.EpisodeEnv, policy, layout, record: bool = Tr
             env_state=np.stack(env_states),
             action=np.stack(actions),
         )
+        if wrist:
+            out["wrist_images"] = np.stack(wrist_images)
     return out
 
 
@@ -162,22 +172,38 @@ def fill_seeds(train_seed: int, eval_seed: int):
         k += 1
 
 
-def generate_task(job) -> tuple[dict, list[dict]]:
-    """Runs one task's expert until `episodes` successes (or `max_attempts`); returns (report, episodes).
+@dataclass(frozen=True)
+class TaskJob:
+    """One task's share of a recording (picklable, so that --workers can run tasks in separate processes)."""
 
-    Picklable in and out, so that --workers can run tasks in separate processes.
-    """
-    (task, instruction, episodes, train_seed, eval_seed, max_attempts, hold, progress, shift, view_name, size,
-     start_jitter) = job
+    task: str
+    instruction: str
+    episodes: int
+    train_seed: int
+    eval_seed: int
+    max_attempts: int
+    hold: int
+    progress: bool
+    shift: str
+    view_name: str
+    size: int
+    start_jitter: float = 0.0
+    wrist: bool = False
+
+
+def generate_task(job: TaskJob) -> tuple[dict, list[dict]]:
+    """Runs one task's expert until `episodes` successes (or `max_attempts`); returns (report, episodes)."""
+    task, episodes, hold, start_jitter = job.task, job.episodes, job.hold, job.start_jitter
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
     t0 = time.perf_counter()
-    env = simlib.EpisodeEnv(task, size=size, shift=simlib.VisualShift.parse(shift), view_name=view_name)
+    env = simlib.EpisodeEnv(task, size=job.size, shift=simlib.VisualShift.parse(job.shift), view_name=job.view_name,
+                            wrist=job.wrist)
     policy = simlib.expert_policy(task)
     kept, tried, frames, render_s = [], 0, 0, 0.0
     sources, failures = [], []
-    for seed in fill_seeds(train_seed, eval_seed):
+    for seed in fill_seeds(job.train_seed, job.eval_seed):
         for li, layout in enumerate(simlib.layouts(task, seed)):
-            if len(kept) >= episodes or tried >= max_attempts:
+            if len(kept) >= episodes or tried >= job.max_attempts:
                 break
             # Pass 1 without rendering (physics only, fast): failed layouts cost no frames.
             # Expert and simulator are deterministic, so pass 2 replays the same episode.
@@ -193,18 +219,18 @@ def generate_task(job) -> tuple[dict, list[dict]]:
             if not ep["success"] or ep["steps"] != probe["steps"]:
                 raise RuntimeError(f"{task} seed {seed} layout {li}: expert replay was not deterministic")
             kept.append(ep)
-            if progress and len(kept) % 10 == 0:
+            if job.progress and len(kept) % 10 == 0:
                 print(f"  {task}: {len(kept)}/{episodes} demos ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
             frames += ep["steps"]
             sources.append({"seed": seed, "layout": li, "steps": ep["steps"], "success_step": ep["success_step"],
                             "start": [round(float(v), 4) for v in ep["start"]]})
-        if len(kept) >= episodes or tried >= max_attempts:
+        if len(kept) >= episodes or tried >= job.max_attempts:
             break
     env.close()
     steps = [e["steps"] for e in kept]
     report = {
         "task": task,
-        "instruction": instruction,
+        "instruction": job.instruction,
         "kept": len(kept),
         "attempts": tried,
         "expert_success_rate": len(kept) / tried if tried else 0.0,
@@ -220,7 +246,8 @@ def generate_task(job) -> tuple[dict, list[dict]]:
         "render_ms_per_frame": round(1000 * render_s / max(1, frames - len(kept)), 3),
         "episodes": sources,
     }
-    return report, [{k: e[k] for k in ("images", "state", "env_state", "action")} for e in kept]
+    keys = ("images", "wrist_images", "state", "env_state", "action")
+    return report, [{k: e[k] for k in keys if k in e} for e in kept]
 
 
 def main(argv=None) -> int:
@@ -245,6 +272,8 @@ def main(argv=None) -> int:
     ap.add_argument("--start-jitter", type=float, default=0.0,
                     help="move the hand, unrecorded, to a start up to this many metres from home on each axis "
                          "before the expert runs (default 0: every demo starts from the home pose)")
+    ap.add_argument("--wrist", action="store_true",
+                    help=f"also record the second camera ({simlib.WRIST_CAMERA}, fixed to the hand) as {simlib.WRIST_KEY}")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     if args.seed == args.eval_seed:
@@ -257,7 +286,7 @@ def main(argv=None) -> int:
     try:
         tasks = simlib.resolve_tasks(args.tasks)
         shift = simlib.VisualShift.parse(args.shift).name
-        writer_features = features(args.action_free, args.size)
+        writer_features = features(args.action_free, args.size, args.wrist)
         writer = LeRobotV3Writer(args.out, fps=simlib.FPS, features=writer_features, robot_type="sawyer",
                                  crf=args.crf, gop=args.gop)
     except (simlib.SimError, DatasetWriteError) as e:
@@ -277,6 +306,7 @@ def main(argv=None) -> int:
         "episodes_per_task": args.episodes,
         "camera": simlib.CAMERA,
         "view": args.view,
+        "wrist_camera": simlib.WRIST_CAMERA if args.wrist else None,
         "image_size": args.size,
         "fps": simlib.FPS,
         "action_free": args.action_free,
@@ -286,8 +316,8 @@ def main(argv=None) -> int:
     }
     t_all = time.perf_counter()
     jobs = [
-        (task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, args.hold, not args.no_progress, shift, args.view, args.size,
-         args.start_jitter)
+        TaskJob(task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, args.hold,
+                not args.no_progress, shift, args.view, args.size, args.start_jitter, args.wrist)
         for task, instr in tasks
     ]
     if args.workers > 1:
@@ -308,7 +338,8 @@ def main(argv=None) -> int:
             }
             src["episode_index"] = writer.add_episode(
                 columns={k: v for k, v in columns.items() if k in writer_features},
-                videos={"observation.image": ep["images"]},
+                videos={"observation.image": ep["images"],
+                        **({simlib.WRIST_KEY: ep["wrist_images"]} if "wrist_images" in ep else {})},
                 task=task_report["instruction"],
             )
             if bar is not None:

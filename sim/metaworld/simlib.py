@@ -38,6 +38,11 @@ TASKS_TOML = HERE / "tasks.toml"
 TRAIN_SEED = 0
 EVAL_SEED = 1
 CAMERA = "corner4"
+# The second camera of a two-camera recording (`--wrist`): Meta-World's behindGripper, fixed to the hand 0.5 m behind
+# the gripper and looking past it, so the gripper and what lies ahead of it share the frame (a wrist camera's role;
+# dataset key observation.images.wrist, served as openpi's observation/wrist_image). Renders upright, full frame.
+WRIST_CAMERA = "behindGripper"
+WRIST_KEY = "observation.images.wrist"
 IMAGE_SIZE = 128
 DEFAULT_VIEW = "full"
 FPS = 80
@@ -300,12 +305,14 @@ class EpisodeEnv:
     """One task's env + renderer; reset(layout) gives the first (image, obs)."""
 
     def __init__(self, task: str, size: int = IMAGE_SIZE, shift: VisualShift = VisualShift(),
-                 view_name: str = DEFAULT_VIEW):
+                 view_name: str = DEFAULT_VIEW, wrist: bool = False):
         self.task = task
         self.env = make_env(task)
         self.shift = shift
         self.max_steps = int(self.env.max_path_length)
         self.renderer = CameraRenderer(self.env.model, size=size, view_name=view_name)
+        # The second camera (WRIST_CAMERA), when asked for: render_wrist().
+        self.wrist = CameraRenderer(self.env.model, camera=WRIST_CAMERA, size=size, rotate=False) if wrist else None
         self._visual_defaults = save_visuals(self.env.model)
 
     def reset(self, layout_task) -> tuple[np.ndarray, np.ndarray]:
@@ -321,8 +328,16 @@ class EpisodeEnv:
     def render(self) -> np.ndarray:
         return self.renderer.render(self.env.data)
 
+    def render_wrist(self) -> np.ndarray:
+        """The second camera's frame now ([size, size, 3] uint8); the env must be made with wrist=True."""
+        if self.wrist is None:
+            raise SimError("render_wrist: this env was made without the second camera (wrist=True)")
+        return self.wrist.render(self.env.data)
+
     def close(self) -> None:
         self.renderer.close()
+        if self.wrist is not None:
+            self.wrist.close()
         self.env.close()
 
 

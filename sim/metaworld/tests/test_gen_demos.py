@@ -280,3 +280,39 @@ def test_size_records_frames_of_that_side_and_bench_sim_evaluates_at_it(tmp_path
     assert gen_demos.FEATURES["observation.image"]["shape"] == [128, 128, 3]
     (out / "expert_success.json").write_text(json.dumps({"view": "full"}))
     assert bench_sim.data_recording(out) == ("full", 128)
+
+
+def test_wrist_records_the_second_camera_frame_for_frame(tmp_path):
+    """--wrist: a second video (simlib.WRIST_KEY) with a frame per row, from the camera that moves with the hand;
+    the first camera's frames and the rollout are those of a plain recording; bench_sim sees the camera."""
+    import bench_sim
+
+    plain, two = tmp_path / "plain", tmp_path / "two"
+    common = ["--tasks", "reach-v3", "--episodes", "1", "--max-attempts", "3", "--size", "64", "--no-progress"]
+    assert gen_demos.main(common + ["--out", str(plain)]) == 0
+    assert gen_demos.main(common + ["--out", str(two), "--wrist"]) == 0
+    info = json.loads((two / "meta/info.json").read_text())
+    assert info["features"][simlib.WRIST_KEY]["shape"] == [64, 64, 3]
+    assert bench_sim.data_has(two, simlib.WRIST_KEY) and not bench_sim.data_has(plain, simlib.WRIST_KEY)
+    assert bench_sim.WRIST_KEY == simlib.WRIST_KEY
+    rows = pq.read_table(two / "data/chunk-000/file-000.parquet").num_rows
+
+    def decode(root, key):
+        with av.open(str(root / f"videos/{key}/chunk-000/file-000.mp4")) as c:
+            return np.stack([f.to_ndarray(format="rgb24").astype(np.float32) for f in c.decode(video=0)])
+
+    wrist, main = decode(two, simlib.WRIST_KEY), decode(two, "observation.image")
+    assert len(wrist) == len(main) == rows
+    assert np.abs(main - decode(plain, "observation.image")).mean() < 1.0, "the first camera is unchanged"
+    assert np.abs(wrist[0] - main[0]).mean() > 10.0, "another camera"
+    assert np.abs(wrist[-1] - wrist[0]).mean() > 2.0, "the wrist view changes over the episode"
+    # It is the camera fixed to the hand (it moves with it), not a fixed one.
+    import mujoco
+
+    env = simlib.EpisodeEnv("reach-v3", size=64, wrist=True)
+    m = env.env.model
+    cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, simlib.WRIST_CAMERA)
+    assert mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.cam_bodyid[cid]) == "hand"
+    env.close()
+    report = json.loads((two / "expert_success.json").read_text())
+    assert report["wrist_camera"] == simlib.WRIST_CAMERA
