@@ -1,6 +1,6 @@
 """Reach alone, 20 demos, 3000 steps (issue 12, fifteenth session): what moves held-out reach — augmented views of the
 cached frames, the conditions in the DiT's adaLN, weight decay, every patch token into the LM, a trained keypoint tower (sixteenth and
-seventeenth sessions), and the same head given the true state — paired on the
+seventeenth sessions), a wrist camera (twentieth and twenty-first), and the same head given the true state — paired on the
 40 held-out layouts of `../metaworld-reach-resolution/` (MT1 seed 1, layouts 0-39):
 `.venvs/sim/bin/python results/metaworld-reach-levers/analyse.py`.
 Each row: successes with a Wilson 95 % interval, and the paired difference to the seed-0 default run (bootstrap over
@@ -40,6 +40,8 @@ ROWS = [
     ("… the layouts as a quarter of each batch, 4000 steps, seed 0", HERE / "sdaf25-s0.json"),
     ("demos from hand starts within 8 cm of home (`--start-jitter 0.08`), seed 0", HERE / "jitter8-s0.json"),
     ("default recipe, seed 0, trained again on a Zen 1 EPYC (nineteenth session)", HERE / "base-s0-zen1.json"),
+    ("a second camera at the wrist (`--wrist`, `vlm.cameras = 2`), seed 0", HERE / "wrist-s0.json"),
+    ("a second camera at the wrist, seed 1", HERE / "wrist-s1.json"),
     ("WoG (stage I 1500 + stage II 1500 steps), seed 0", HERE / "wog-s0.json"),
     ("WoG with the keypoint tower, seed 0", HERE / "wogkp-s0.json"),
     ("head given the true 39-D state instead of z, seed 0", HERE / "oracle-s0.json"),
@@ -67,5 +69,5 @@ if __name__ == "__main__":
     base = [HERE.parent / "metaworld-reach-resolution/r128.json", HERE / "base-s1.json", HERE / "base-s2.json"]
     matched_seeds("all 81 patch tokens into the LM", [HERE / f"pool9-s{s}.json" for s in range(3)], base)
     for name, label in [("kp", "keypoint tower"), ("kpaug", "keypoint tower + pixel augmentation"),
-                        ("kpz", "keypoint tower added to z")]:
+                        ("kpz", "keypoint tower added to z"), ("wrist", "a second camera at the wrist")]:
         matched_seeds(label, [HERE / f"{name}-s{s}.json" for s in range(3)], base)
