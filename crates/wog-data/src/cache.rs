@@ -245,7 +245,7 @@ impl FeatureCache {
     ) -> Result<Self> {
         std::fs::create_dir_all(dir).map_err(|e| file_err(dir, format!("cannot create: {e}")))?;
         let fpath = dir.join("features.f16");
-        let tmp = dir.join("features.f16.tmp");
+        let tmp = temp_path(&fpath);
         let file = std::fs::File::create(&tmp).map_err(|e| file_err(&tmp, format!("cannot create: {e}")))?;
         let mut w = std::io::BufWriter::new(file);
         let per = tokens * dim;
@@ -303,7 +303,7 @@ impl FeatureCache {
             views: views.cloned(),
         };
         let mpath = dir.join("meta.json");
-        let mtmp = dir.join("meta.json.tmp");
+        let mtmp = temp_path(&mpath);
         let text = serde_json::to_string_pretty(&meta).map_err(|e| file_err(&mpath, e))?;
         std::fs::write(&mtmp, text).map_err(|e| file_err(&mtmp, format!("cannot write: {e}")))?;
         std::fs::rename(&mtmp, &mpath).map_err(|e| file_err(&mpath, format!("cannot write: {e}")))?;
@@ -373,4 +373,14 @@ impl FeatureCache {
 
 fn short(h: &str) -> String {
     h.chars().take(12).collect()
+}
+
+/// A temporary file beside `path`, of this build alone: two builds of one cache at once (two runs started on one
+/// dataset) each write their own and the last rename wins, where a shared name let one truncate the other's file.
+fn temp_path(path: &Path) -> std::path::PathBuf {
+    static BUILDS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = BUILDS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(format!(".tmp.{}.{n}", std::process::id()));
+    path.with_file_name(name)
 }

@@ -408,3 +408,38 @@ fn a_second_camera_follows_the_first_decoded_and_cached() {
     let got = &bc.future_features[2 * 4 * 6..2 * 4 * 6 + 6];
     assert!(got.iter().zip(&fut).all(|(a, w)| (a - w).abs() <= w.abs() * 1e-3 + 1e-3), "future: the main camera");
 }
+
+#[test]
+fn two_builds_of_one_cache_at_once_both_succeed_and_agree() {
+    // Two runs started on one dataset build its cache at the same time: here the second runs to the end while the
+    // first is between batches. Each writes a temporary file of its own; with one shared name the second truncated
+    // the first's and the first's rename then failed.
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    write(&root, &[10, 6], wog_data::lerobot::ImageStorage::Png);
+    let ds = Arc::new(LeRobotDataset::open(&root).unwrap());
+    let cdir = FeatureCache::default_dir(&ds, "toy", "abc123");
+    let build = |enc: &mut dyn FnMut(&[Image]) -> wog_data::Result<Vec<f32>>| {
+        FeatureCache::build(&cdir, &ds, "observation.image", "toy", "abc123", (2, 3), 4, None, enc, None)
+    };
+    let mut inner_done = false;
+    let mut outer = |f: &[Image]| {
+        if !inner_done {
+            inner_done = true;
+            build(&mut encoder).unwrap();
+        }
+        encoder(f)
+    };
+    let cache = build(&mut outer).unwrap();
+    assert!(inner_done);
+    let again = FeatureCache::open(&cdir, &ds, "toy", "abc123", None).unwrap();
+    assert_eq!(again.meta.frames, 16);
+    let frame = ds.episode_frames(1, "observation.image").unwrap()[2].clone();
+    let want = encoder(std::slice::from_ref(&frame)).unwrap();
+    let (a, b) = (cache.frame(12), again.frame(12));
+    for (x, y) in a.iter().zip(&want).chain(b.iter().zip(&want)) {
+        assert!((x - y).abs() < 1e-2, "{x} vs {y}");
+    }
+    let left: Vec<_> = std::fs::read_dir(&cdir).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(left.len(), 2, "only features.f16 and meta.json are left: {left:?}");
+}
