@@ -42,6 +42,7 @@ ROWS = [
     ("default recipe, seed 0, trained again on a Zen 1 EPYC (nineteenth session)", HERE / "base-s0-zen1.json"),
     ("a second camera at the wrist (`--wrist`, `vlm.cameras = 2`), seed 0", HERE / "wrist-s0.json"),
     ("a second camera at the wrist, seed 1", HERE / "wrist-s1.json"),
+    ("a second camera at the wrist, seed 2", HERE / "wrist-s2.json"),
     ("WoG (stage I 1500 + stage II 1500 steps), seed 0", HERE / "wog-s0.json"),
     ("WoG with the keypoint tower, seed 0", HERE / "wogkp-s0.json"),
     ("head given the true 39-D state instead of z, seed 0", HERE / "oracle-s0.json"),
