@@ -172,14 +172,7 @@ mod tests {
         let policy = wog_nn::with_global_rng(|| {
             let policy = Policy::new(&cfg, wog_nn::Device::Cpu, 5).unwrap();
             // The head's adaLN-Zero / final layers start at zero; perturb them so chunks depend on image and prompt.
-            wog_nn::manual_seed(9);
-            wog_nn::no_grad(|| {
-                for (name, mut t) in wog_nn::io::named_variables(&policy.vs) {
-                    if name.starts_with("head.") {
-                        let _ = t.g_add_(&(t.randn_like() * 0.05));
-                    }
-                }
-            });
+            policy.perturb_head(9, 0.05);
             policy
         });
         Arc::new(TrainedPolicy::from_policy(policy, None))

@@ -411,6 +411,22 @@ impl Policy {
         Ok(self.head.sample_from(&cond, &self.chunk_noise(seeds), self.cfg.head.sample_steps))
     }
 
+    /// Adds seeded noise (N(0, `scale`²)) to every weight of the head. A freshly built head answers every input
+    /// with the same chunk (its adaLN-Zero modulations and final layer start at zero); tests and smoke runs that
+    /// need the chunk to depend on image, prompt and state call this on an untrained policy.
+    pub fn perturb_head(&self, seed: u64, scale: f64) {
+        wog_nn::with_global_rng(|| {
+            wog_nn::manual_seed(seed);
+            wog_nn::no_grad(|| {
+                for (name, mut t) in wog_nn::io::named_variables(&self.vs) {
+                    if name.starts_with("head.") {
+                        let _ = t.g_add_(&(t.randn_like() * scale));
+                    }
+                }
+            });
+        });
+    }
+
     /// The initial noise the sampler starts from for one chunk per seed: [`Policy::action_noise`] of each seed,
     /// scaled by `head.sample_noise`. -> [seeds, horizon, action_dim] f32 on the CPU.
     pub fn chunk_noise(&self, seeds: &[u64]) -> Tensor {

@@ -17,16 +17,7 @@ fn the_wrist_image_is_the_second_camera() {
     cfg.vlm.cameras = 2;
     let policy = Policy::new(&cfg, wog_nn::Device::Cpu, 0).unwrap();
     // The head starts with zeroed output layers (every chunk the same): perturb it so the inputs show.
-    wog_nn::with_global_rng(|| {
-        wog_nn::manual_seed(7);
-        wog_nn::no_grad(|| {
-            for (name, mut t) in wog_nn::io::named_variables(&policy.vs) {
-                if name.starts_with("head.") {
-                    let _ = t.g_add_(&(t.randn_like() * 0.05));
-                }
-            }
-        });
-    });
+    policy.perturb_head(7, 0.05);
     let s = cfg.vlm.image_size as usize;
     let trained = TrainedPolicy::from_policy(policy, None);
     let keys = trained.metadata().extras.iter().find(|(k, _)| k == "image_keys").map(|(_, v)| format!("{v:?}"));

@@ -77,16 +77,7 @@ impl Adam {
 /// Perturbs the head's zero-initialised (adaLN-Zero, final layer) weights, so its chunk depends on the
 /// conditions (image, prompt, state), not only on the noise.
 pub fn wake_head(p: &Policy) {
-    wog_nn::with_global_rng(|| {
-        wog_nn::manual_seed(7);
-        wog_nn::no_grad(|| {
-            for (name, mut t) in wog_nn::io::named_variables(&p.vs) {
-                if name.starts_with("head.") {
-                    let _ = t.g_add_(&(t.randn_like() * 0.05));
-                }
-            }
-        });
-    });
+    p.perturb_head(7, 0.05);
 }
 
 pub fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
