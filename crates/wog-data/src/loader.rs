@@ -271,14 +271,6 @@ impl Shared {
             }
             o.state.extend_from_slice(&s.state);
             o.state_target.extend_from_slice(&s.state_target);
-            if 1 + spec.extra_image_keys.len() != o.cameras {
-                return Err(input_err(format!(
-                    "{}: {} cameras (image_key + extra_image_keys), the batch's {}",
-                    src.name,
-                    1 + spec.extra_image_keys.len(),
-                    o.cameras
-                )));
-            }
             o.images.extend_from_slice(&s.image.data);
             for f in &s.extra_images {
                 if (f.height, f.width) != (o.height, o.width) {
@@ -302,21 +294,7 @@ impl Shared {
                     if src.cache_current {
                         let v = if src.draw_views && c.meta.views() > 1 { rng.gen_range(0..c.meta.views()) } else { 0 };
                         c.extend_view(from + t, v, &mut o.image_features);
-                        if src.extra_caches.len() != spec.extra_image_keys.len() {
-                            return Err(input_err(format!(
-                                "{}: {} extra cameras but {} of their feature caches",
-                                src.name,
-                                spec.extra_image_keys.len(),
-                                src.extra_caches.len()
-                            )));
-                        }
                         for e in &src.extra_caches {
-                            if (e.meta.tokens, e.meta.dim) != o.feature_shape {
-                                return Err(input_err(format!(
-                                    "{}: the cameras' cached features differ in shape",
-                                    src.name
-                                )));
-                            }
                             e.extend_frame(from + t, &mut o.image_features);
                         }
                     }
@@ -375,9 +353,31 @@ impl Loader {
         if cfg.batch_size == 0 {
             return Err(input_err("loader: batch_size must be > 0"));
         }
+        let cameras = 1 + sources[0].spec.extra_image_keys.len();
         for s in &sources {
             if s.dataset.num_frames() == 0 {
                 return Err(input_err(format!("{}: dataset has no frames", s.name)));
+            }
+            // A batch holds one camera count, and each camera's cached features sit in one [cameras · tokens] row.
+            let n = 1 + s.spec.extra_image_keys.len();
+            if n != cameras {
+                return Err(input_err(format!(
+                    "{}: {n} cameras (image_key + extra_image_keys), the first source's {cameras}",
+                    s.name
+                )));
+            }
+            if let (Some(c), true) = (&s.cache, s.cache_current) {
+                if s.extra_caches.len() != n - 1 {
+                    return Err(input_err(format!(
+                        "{}: {} extra cameras but {} of their feature caches",
+                        s.name,
+                        n - 1,
+                        s.extra_caches.len()
+                    )));
+                }
+                if s.extra_caches.iter().any(|e| (e.meta.tokens, e.meta.dim) != (c.meta.tokens, c.meta.dim)) {
+                    return Err(input_err(format!("{}: the cameras' cached features differ in shape", s.name)));
+                }
             }
         }
         let total: f64 = probs.iter().sum();

@@ -351,7 +351,8 @@ fn task_weights_set_each_tasks_share_of_the_draws() {
 
 /// A second camera (`extra_image_keys`): decoded, each sample's frames follow one another (main camera first);
 /// from the caches, each sample's features are the main camera's then the wrist's, both of frame t, and the future
-/// frames stay the main camera's. A missing camera cache is an error, not a silent single camera.
+/// frames stay the main camera's. A missing camera cache is an error when the loader is made, not a silent single
+/// camera.
 #[test]
 fn a_second_camera_follows_the_first_decoded_and_cached() {
     let dir = tempfile::tempdir().unwrap();
@@ -392,7 +393,7 @@ fn a_second_camera_follows_the_first_decoded_and_cached() {
     let cam = FeatureCache::camera_dir(&base, wrist);
     assert_eq!(cam.file_name().unwrap().to_string_lossy(), format!("toy-abc123@{wrist}"));
     let cur = Source { spec: spec.clone(), cache_current: true, ..source(ds.clone(), Some(main.clone())) };
-    let e = Loader::new(vec![cur.clone()], vec![1.0], cfg.clone()).unwrap().next_batch().unwrap_err().to_string();
+    let e = Loader::new(vec![cur.clone()], vec![1.0], cfg.clone()).err().unwrap().to_string();
     assert!(e.contains("extra cameras"), "{e}");
     let with = Source { extra_caches: vec![Arc::new(build(&cam, wrist))], ..cur };
     let bc = Loader::new(vec![with], vec![1.0], cfg).unwrap().next_batch().unwrap();
