@@ -126,25 +126,14 @@ pub fn cache_build(
         ProgressStyle::with_template("{prefix} [{bar:40}] {pos}/{len} frames {per_sec} eta {eta}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    pb.set_prefix(format!("cache {encoder_name}"));
-    let (cache, built) = FeatureCache::open_or_build(
-        &dir,
-        &ds,
-        image_key,
-        encoder_name,
-        weights_hash,
-        shape,
-        batch,
-        views,
-        encoder,
-        Some(&pb),
-    )?;
-    pb.finish_and_clear();
-    tracing::info!("feature cache {} {}", cache.dir().display(), if built { "built" } else { "up to date" });
-    for key in extra_image_keys {
-        let cdir = FeatureCache::camera_dir(&dir, key);
+    // The main camera (with its views), then each further camera's frames as recorded.
+    let main = (dir.clone(), image_key, format!("cache {encoder_name}"), views);
+    let extra = extra_image_keys
+        .iter()
+        .map(|k| (FeatureCache::camera_dir(&dir, k), k.as_str(), format!("cache {encoder_name} {k}"), None));
+    for (cdir, key, prefix, views) in std::iter::once(main).chain(extra) {
         pb.reset();
-        pb.set_prefix(format!("cache {encoder_name} {key}"));
+        pb.set_prefix(prefix);
         let (cache, built) = FeatureCache::open_or_build(
             &cdir,
             &ds,
@@ -153,7 +142,7 @@ pub fn cache_build(
             weights_hash,
             shape,
             batch,
-            None,
+            views,
             encoder,
             Some(&pb),
         )?;
