@@ -223,8 +223,9 @@ impl TrainedPolicy {
         Ok(self.act_batch(std::slice::from_ref(obs))?.remove(0))
     }
 
-    /// One forward pass for several observations: one chunk each, in order.
-    pub fn act_batch(&self, obs: &[Observation]) -> Result<Vec<ActionChunk>> {
+    /// The observations' camera images as the model's uint8 input, checked against its size and camera count:
+    /// [n, s, s, 3], or [n, 2, s, s, 3] (observation/image, then observation/wrist_image) for a model of two.
+    pub fn images(&self, obs: &[Observation]) -> Result<Tensor> {
         let s = self.image_size();
         let bad = |index: usize, msg: String| PolicyError::Observation { index, msg };
         let cameras = self.cameras;
@@ -251,13 +252,19 @@ impl TrainedPolicy {
                 pixels.extend_from_slice(&img.data);
             }
         }
+        Ok(match cameras {
+            1 => Tensor::from_slice(&pixels).view([obs.len() as i64, s as i64, s as i64, 3]),
+            c => Tensor::from_slice(&pixels).view([obs.len() as i64, c as i64, s as i64, s as i64, 3]),
+        })
+    }
+
+    /// One forward pass for several observations: one chunk each, in order.
+    pub fn act_batch(&self, obs: &[Observation]) -> Result<Vec<ActionChunk>> {
+        let bad = |index: usize, msg: String| PolicyError::Observation { index, msg };
         let prompts: Vec<String> = obs.iter().map(|o| o.prompt.clone()).collect();
         let seeds: Vec<u64> = obs.iter().map(|o| o.noise_seed.unwrap_or_else(default_seed)).collect();
         let (h, d) = (self.meta.action_horizon, self.meta.action_dim);
-        let images = match cameras {
-            1 => Tensor::from_slice(&pixels).view([obs.len() as i64, s as i64, s as i64, 3]),
-            c => Tensor::from_slice(&pixels).view([obs.len() as i64, c as i64, s as i64, s as i64, 3]),
-        };
+        let images = self.images(obs)?;
         let state = match self.meta.state_dim {
             None => None,
             Some(sd) => {

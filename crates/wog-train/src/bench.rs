@@ -53,15 +53,6 @@ fn bench_observation(s: usize, cameras: i64) -> Result<Observation> {
     Ok(obs)
 }
 
-/// The observation's cameras as the policy's uint8 input: [1, s, s, 3], or [1, 2, s, s, 3] with a wrist image.
-fn observation_pixels(obs: &Observation) -> Tensor {
-    let s = obs.image.height as i64;
-    match &obs.wrist_image {
-        None => Tensor::from_slice(&obs.image.data).view([1, s, s, 3]),
-        Some(w) => Tensor::from_slice(&[obs.image.data.as_slice(), w.data.as_slice()].concat()).view([1, 2, s, s, 3]),
-    }
-}
-
 /// Times `steps` training steps at batch `b` and `steps` chunks (after 2 warm-up calls each). `kind` is the
 /// compute dtype: f32, or bf16 by libtorch's autocast from the f32 weights, as `run.dtype = "bf16"` trains and
 /// as the PyTorch reference runs; backward runs outside autocast.
@@ -113,9 +104,9 @@ pub fn chunk_breakdown(policy: Policy, reps: usize, kind: Kind) -> Result<Vec<(S
     let s = cfg.vlm.image_size as i64;
     let obs = bench_observation(s as usize, cfg.vlm.cameras)?;
     let instruction = obs.prompt.clone();
-    let u8_image = observation_pixels(&obs);
     let steps = cfg.head.sample_steps.max(1);
     let trained = TrainedPolicy::from_policy(policy, None).with_compute(kind);
+    let u8_image = trained.images(std::slice::from_ref(&obs))?;
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); 8 + steps];
     // Each rep times the parts, then the whole chunk, so both see the same machine state.
     for rep in 0..reps + 2 {
