@@ -15,6 +15,9 @@ use wog_nn::attention::{Attention, AttnConfig, AttnNames};
 use wog_nn::layers::{sinusoidal_embedding, Activation, LayerNorm, Linear, Mlp};
 use wog_nn::{Init, Kind, Path, Tensor};
 
+mod native;
+pub use native::NativeHead;
+
 const FREQ_DIM: i64 = 256;
 
 /// Timestep embedder: sinusoidal(256) → Linear → SiLU → Linear.

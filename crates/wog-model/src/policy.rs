@@ -4,7 +4,7 @@
 use crate::config::{ConditionTarget, PolicyConfig};
 use crate::encoders::{self, FrozenEncoders};
 use crate::future::FutureEncoder;
-use crate::head::DitHead;
+use crate::head::{DitHead, NativeHead};
 use crate::losses::{LossOutput, Objective};
 use crate::predictor::{cosine_loss, ConditionPredictor, TargetGroup};
 use crate::state_decoder::StateDecoder;
@@ -57,6 +57,10 @@ pub struct Policy {
     pub state_decoder: Option<StateDecoder>,
     /// Frozen foundation encoders, in a store of their own (never checkpointed with the policy).
     pub frozen: FrozenEncoders,
+    /// A snapshot of the head's weights that integrates chunks on f32 buffers ([`Policy::compile_native_head`]),
+    /// used by the acting methods where it applies (CPU, f32). None until asked for: training changes the
+    /// weights it copies.
+    native_head: Option<NativeHead>,
 }
 
 impl Policy {
@@ -83,7 +87,8 @@ impl Policy {
         let kp = cfg.vlm.keypoints.as_ref().map(|k| k.keypoints);
         let state_decoder =
             cfg.state_decoder.as_ref().map(|c| StateDecoder::new(&root / "state_decoder", c, z_dim, kp)).transpose()?;
-        let policy = Self { cfg: cfg.clone(), vs, vlm, future, head, predictor, state_decoder, frozen };
+        let policy =
+            Self { cfg: cfg.clone(), vs, vlm, future, head, predictor, state_decoder, frozen, native_head: None };
         encoders::load_vlm_weights(&policy.vs, &cfg.vlm, lm_weights)?;
         Ok(policy)
     }
@@ -381,7 +386,30 @@ impl Policy {
         let b = cond.size()[0];
         let noise = Tensor::randn([b, self.cfg.head.horizon, self.cfg.head.action_dim], (Kind::Float, cond.device()))
             * self.cfg.head.sample_noise;
-        Ok(self.head.sample_from(&cond, &noise, self.cfg.head.sample_steps))
+        self.sample(&cond, &noise)
+    }
+
+    /// Copies the head's weights for the acting methods' sampler on f32 buffers ([`NativeHead`]: the same chunks
+    /// as [`DitHead::sample_from`] without libtorch's per-op cost). For a policy whose weights no longer change
+    /// (a loaded checkpoint): what changes the weights afterwards (training, [`Policy::perturb_head`]) is not
+    /// seen by the copy until this is called again.
+    pub fn compile_native_head(&mut self) -> Result<()> {
+        self.native_head = Some(NativeHead::new(&self.head, self.cfg.head.sample_steps)?);
+        Ok(())
+    }
+
+    /// Whether the acting methods integrate with the native head (after [`Policy::compile_native_head`]).
+    pub fn has_native_head(&self) -> bool {
+        self.native_head.is_some()
+    }
+
+    /// The chunks from initial noise [b, horizon, action_dim] under conditions cond [b, m, hidden]: the native
+    /// head where it applies (CPU, f32), else the planned libtorch sampler.
+    pub fn sample(&self, cond: &Tensor, noise: &Tensor) -> Result<Tensor> {
+        match &self.native_head {
+            Some(n) if n.applies(cond) => Ok(n.sample(cond, noise)?),
+            _ => Ok(self.head.sample_from(cond, noise, self.cfg.head.sample_steps)),
+        }
     }
 
     /// [`Policy::act`] with the initial noise drawn from `seed` (see [`Policy::action_noise`]): the same image,
@@ -408,7 +436,7 @@ impl Policy {
         if seeds.len() as i64 != b {
             return Err(PolicyError::Input(format!("seeds: got {}, expected one per image ({b})", seeds.len())));
         }
-        Ok(self.head.sample_from(&cond, &self.chunk_noise(seeds), self.cfg.head.sample_steps))
+        self.sample(&cond, &self.chunk_noise(seeds))
     }
 
     /// Adds seeded noise (N(0, `scale`²)) to every weight of the head. A freshly built head answers every input

@@ -3,9 +3,11 @@
 //! parameter random (adaLN-Zero's zero init would make the velocity 0 and the test vacuous), its chunks equal a
 //! plain Euler loop over `velocity` to 1e-5 — with one condition token (inference: z) and with several
 //! (stage I's [z; O^c]), one action per DiT token and four, and with the global conditions in the adaLN too
-//! (`adaln_conditions`: every row's modulations differ), from z or from a state token alone (the oracle).
+//! (`adaln_conditions`: every row's modulations differ), from z or from a state token alone (the oracle). The
+//! native head (`NativeHead`: the same integration on f32 buffers, what acting on the CPU uses) is held to the
+//! same 1e-5 in every one of those cases.
 use wog_model::config::HeadConfig;
-use wog_model::head::DitHead;
+use wog_model::head::{DitHead, NativeHead};
 use wog_nn::{Device, Kind, Tensor, VarStore};
 
 fn head(action_patch: i64, adaln: bool, state: bool) -> (VarStore, DitHead) {
@@ -63,6 +65,12 @@ fn check_with(action_patch: i64, oc_tokens: Option<i64>, adaln: bool, state: boo
     );
     assert!(moved > 0.5, "the velocity is ~0 ({moved}): the comparison says nothing");
     assert!(diff <= 1e-5, "the planned sampler differs from the training path's velocity by {diff}");
+    let native = NativeHead::new(&head, 10).unwrap();
+    assert!(native.applies(&cond));
+    let ours = wog_nn::no_grad(|| native.sample(&cond, &noise)).unwrap();
+    let diff = f64::try_from((&ours - &want).abs().max()).unwrap();
+    eprintln!("  native head: max |native - reference| {diff:.2e}");
+    assert!(diff <= 1e-5, "the native head differs from the training path's velocity by {diff}");
 }
 
 #[test]

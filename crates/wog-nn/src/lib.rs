@@ -7,6 +7,7 @@
 pub mod attention;
 pub mod autocast;
 pub mod conv;
+pub mod cpu;
 pub mod int8;
 pub mod io;
 pub mod layers;

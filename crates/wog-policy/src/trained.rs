@@ -151,7 +151,12 @@ impl TrainedPolicy {
     }
 
     /// Wraps a policy already in memory (`norm`: how to un-normalise its chunks; `None` leaves them normalised).
-    pub fn from_policy(policy: Policy, norm: Option<ActionNorm>) -> Self {
+    /// Its head's weights are copied for the native sampler ([`Policy::compile_native_head`]): change them
+    /// before wrapping, not after.
+    pub fn from_policy(mut policy: Policy, norm: Option<ActionNorm>) -> Self {
+        if let Err(e) = policy.compile_native_head() {
+            tracing::warn!("the DiT head integrates through libtorch: its native copy failed ({e})");
+        }
         let s = policy.cfg.vlm.image_size as usize;
         let meta = ServerMetadata {
             model: policy.cfg.name.clone(),

@@ -107,10 +107,10 @@ pub fn chunk_breakdown(policy: Policy, reps: usize, kind: Kind) -> Result<Vec<(S
     let steps = cfg.head.sample_steps.max(1);
     let trained = TrainedPolicy::from_policy(policy, None).with_compute(kind);
     let u8_image = trained.images(std::slice::from_ref(&obs))?;
-    let mut times: Vec<Vec<f64>> = vec![Vec::new(); 8 + steps];
+    let mut times: Vec<Vec<f64>> = vec![Vec::new(); 9 + steps];
     // Each rep times the parts, then the whole chunk, so both see the same machine state.
     for rep in 0..reps + 2 {
-        let mut lap = Vec::with_capacity(8 + steps);
+        let mut lap = Vec::with_capacity(9 + steps);
         {
             let policy = trained.model();
             let _g = wog_nn::no_grad_guard();
@@ -149,6 +149,10 @@ pub fn chunk_breakdown(policy: Policy, reps: usize, kind: Kind) -> Result<Vec<(S
                 }
                 let _ = x.sum(Kind::Float).double_value(&[]);
                 mark(&mut lap);
+                // What acting integrates with: the native head (f32 on the CPU), else the planned sampler.
+                let x = policy.sample(&cond, &policy.chunk_noise(&[0]))?;
+                let _ = x.sum(Kind::Float).double_value(&[]);
+                mark(&mut lap);
                 Ok(())
             })??;
         }
@@ -168,6 +172,10 @@ pub fn chunk_breakdown(policy: Policy, reps: usize, kind: Kind) -> Result<Vec<(S
             .collect();
     names.extend((0..steps).map(|i| format!("DiT Euler step {}", i + 1)));
     names.extend(["read back".to_string(), format!("DiT, {steps} steps without the plan (training path)")]);
+    names.push(format!(
+        "DiT, {steps} steps as acting integrates ({})",
+        if trained.model().has_native_head() && kind == Kind::Float { "native, plan included" } else { "planned" }
+    ));
     names.push("whole chunk (TrainedPolicy::act)".into());
     Ok(names.into_iter().zip(times.into_iter().map(median)).collect())
 }
