@@ -17,18 +17,21 @@ pub fn normal_init() -> Init {
 pub struct Linear {
     pub weight: Tensor,
     pub bias: Option<Tensor>,
-    /// Inference-only int8 state (see [`crate::int8`]): off unless a policy is quantised to act.
-    int8: RefCell<Int8State>,
+    /// Inference-only state: int8 (see [`crate::int8`]) or oneDNN's prepacked f32 weight (see
+    /// [`crate::onednn`]); off unless a policy is set up to act.
+    infer: RefCell<Inference>,
 }
 
 #[derive(Debug, Default)]
-enum Int8State {
+enum Inference {
     #[default]
     Off,
     /// f32 forward passes that record their activation ranges (calibration).
     Observing(Observer),
     /// The int8 layer, and the ranges it was built from (for a caller that fuses layers).
     On(Int8Linear, Int8Ranges),
+    /// A copy of the weight in oneDNN's layout, for f32 inputs on the CPU.
+    Packed(crate::onednn::PackedLinear),
 }
 
 impl Linear {
@@ -39,7 +42,7 @@ impl Linear {
     pub fn with_init(vs: Path, in_dim: i64, out_dim: i64, bias: bool, init: Init) -> Self {
         let weight = vs.var("weight", &[out_dim, in_dim], init);
         let bias = bias.then(|| vs.var("bias", &[out_dim], Init::Const(0.0)));
-        Self { weight, bias, int8: RefCell::default() }
+        Self { weight, bias, infer: RefCell::default() }
     }
 
     /// Zero-initialised (DiT adaLN-Zero and final layers).
@@ -55,11 +58,15 @@ impl Linear {
     /// (mixed precision; gradients flow back to the f32 weights). A layer switched to int8
     /// ([`Linear::quantize_int8`]) answers an f32 input with the int8 kernel.
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        match &mut *self.int8.borrow_mut() {
-            Int8State::Off => {}
-            Int8State::On(q, _) if x.kind() == Kind::Float => return q.forward(x),
-            Int8State::On(..) => {}
-            Int8State::Observing(obs) => {
+        match &mut *self.infer.borrow_mut() {
+            Inference::Off => {}
+            Inference::On(q, _) if x.kind() == Kind::Float => return q.forward(x),
+            Inference::On(..) => {}
+            Inference::Packed(p) if x.kind() == Kind::Float && x.device() == crate::Device::Cpu => {
+                return p.forward(x).unwrap_or_else(|e| panic!("{e}"));
+            }
+            Inference::Packed(_) => {}
+            Inference::Observing(obs) => {
                 let y = self.forward_float(x);
                 obs.record(x, &y);
                 return y;
@@ -81,13 +88,13 @@ impl Linear {
 impl Linear {
     /// Starts recording the activation ranges of the following f32 forward passes (int8 calibration).
     pub fn observe_int8(&self) {
-        *self.int8.borrow_mut() = Int8State::Observing(Observer::default());
+        *self.infer.borrow_mut() = Inference::Observing(Observer::default());
     }
 
     /// The ranges recorded since [`Linear::observe_int8`] (`None` before any call, or when not observing).
     pub fn observed_int8(&self) -> Option<Int8Ranges> {
-        match &*self.int8.borrow() {
-            Int8State::Observing(o) => o.ranges(),
+        match &*self.infer.borrow() {
+            Inference::Observing(o) => o.ranges(),
             _ => None,
         }
     }
@@ -95,25 +102,37 @@ impl Linear {
     /// Answers f32 inputs with an int8 copy of the current weights at `ranges` from now on (CPU only).
     pub fn quantize_int8(&self, ranges: &Int8Ranges) -> crate::Result<()> {
         let q = Int8Linear::new(&self.weight, self.bias.as_ref(), ranges)?;
-        *self.int8.borrow_mut() = Int8State::On(q, ranges.clone());
+        *self.infer.borrow_mut() = Inference::On(q, ranges.clone());
         Ok(())
     }
 
     /// The ranges an int8 layer was built from (`None` while it computes in f32).
     pub fn int8_ranges(&self) -> Option<Int8Ranges> {
-        match &*self.int8.borrow() {
-            Int8State::On(_, r) => Some(r.clone()),
+        match &*self.infer.borrow() {
+            Inference::On(_, r) => Some(r.clone()),
             _ => None,
         }
     }
 
-    /// Back to the f32 weights (ends calibration or int8).
+    /// Back to the f32 weights (ends calibration, int8 or prepacking).
     pub fn clear_int8(&self) {
-        *self.int8.borrow_mut() = Int8State::Off;
+        *self.infer.borrow_mut() = Inference::Off;
     }
 
     pub fn is_int8(&self) -> bool {
-        matches!(&*self.int8.borrow(), Int8State::On(..))
+        matches!(&*self.infer.borrow(), Inference::On(..))
+    }
+
+    /// Answers f32 inputs on the CPU with oneDNN's GEMM on a prepacked copy of the current weights from now on
+    /// (inference: later changes to the weights are not seen). Errors where libtorch lacks the ops.
+    pub fn prepack_f32(&self) -> crate::Result<()> {
+        let p = crate::onednn::PackedLinear::new(&self.weight, self.bias.as_ref())?;
+        *self.infer.borrow_mut() = Inference::Packed(p);
+        Ok(())
+    }
+
+    pub fn is_prepacked(&self) -> bool {
+        matches!(&*self.infer.borrow(), Inference::Packed(_))
     }
 }
 

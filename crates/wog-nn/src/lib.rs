@@ -11,6 +11,7 @@ pub mod cpu;
 pub mod int8;
 pub mod io;
 pub mod layers;
+pub mod onednn;
 pub mod params;
 
 pub use tch::{nn::Init, nn::Path, nn::VarStore, no_grad, no_grad_guard, Device, Kind, TchError, Tensor};

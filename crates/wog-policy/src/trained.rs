@@ -151,11 +151,20 @@ impl TrainedPolicy {
     }
 
     /// Wraps a policy already in memory (`norm`: how to un-normalise its chunks; `None` leaves them normalised).
-    /// Its head's weights are copied for the native sampler ([`Policy::compile_native_head`]): change them
-    /// before wrapping, not after.
+    /// Its head's weights are copied for the native sampler ([`Policy::compile_native_head`]) and, on the CPU,
+    /// its vision towers' f32 linear layers are prepacked for oneDNN ([`wog_nn::layers::Linear::prepack_f32`]):
+    /// change the weights before wrapping, not after.
     pub fn from_policy(mut policy: Policy, norm: Option<ActionNorm>) -> Self {
         if let Err(e) = policy.compile_native_head() {
             tracing::warn!("the DiT head integrates through libtorch: its native copy failed ({e})");
+        }
+        if policy.device() == wog_nn::Device::Cpu {
+            // The vision towers' f32 linears (those not in int8) on oneDNN's prepacked weights.
+            let towers = crate::int8::quantisable_linears(&policy);
+            if let Err(e) = towers.iter().filter(|(_, l)| !l.is_int8()).try_for_each(|(_, l)| l.prepack_f32()) {
+                tracing::warn!("the vision towers' linear layers stay on libtorch's linear: {e}");
+                towers.iter().filter(|(_, l)| l.is_prepacked()).for_each(|(_, l)| l.clear_int8());
+            }
         }
         let s = policy.cfg.vlm.image_size as usize;
         let meta = ServerMetadata {

@@ -1,5 +1,6 @@
-//! `TrainedPolicy` acts through the native head (the DiT's integration on f32 buffers) and answers what the
-//! libtorch sampler answers for the same policy, observations and seeds, batched or not.
+//! `TrainedPolicy` acts through the native head (the DiT's integration on f32 buffers) and vision towers on
+//! oneDNN's prepacked weights, and answers what the plain libtorch path answers for the same policy,
+//! observations and seeds, batched or not.
 use std::path::Path;
 use wog_model::config::PolicyConfig;
 use wog_model::Policy;
@@ -16,12 +17,15 @@ fn policy(cfg: &PolicyConfig) -> Policy {
 }
 
 #[test]
-fn acting_through_the_native_head_equals_the_libtorch_sampler() {
+fn acting_through_the_native_head_and_prepacked_towers_equals_plain_libtorch() {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/models/tiny.toml");
     let cfg = PolicyConfig::from_file(&path).unwrap();
     let s = cfg.vlm.image_size as usize;
     let trained = TrainedPolicy::from_policy(policy(&cfg), None);
     assert!(trained.model().has_native_head(), "a wrapped policy acts through the native head");
+    let towers = wog_policy::int8::quantisable_linears(&trained.model()).len();
+    assert!(towers > 0);
+    assert!(wog_policy::int8::quantisable_linears(&trained.model()).iter().all(|(_, l)| l.is_prepacked()));
     let reference = policy(&cfg);
     assert!(!reference.has_native_head());
 
