@@ -151,15 +151,17 @@ impl TrainedPolicy {
     }
 
     /// Wraps a policy already in memory (`norm`: how to un-normalise its chunks; `None` leaves them normalised).
-    /// Its head's weights are copied for the native sampler ([`Policy::compile_native_head`]) and, on the CPU,
-    /// its vision towers' f32 linear layers are prepacked for oneDNN ([`wog_nn::layers::Linear::prepack_f32`]):
-    /// change the weights before wrapping, not after.
+    /// Its head's weights are copied for the native sampler ([`Policy::compile_native_head`]) and, on the CPU at
+    /// two or more libtorch threads, its vision towers' f32 linear layers are prepacked for oneDNN
+    /// ([`wog_nn::layers::Linear::prepack_f32`]): change the weights before wrapping, not after.
     pub fn from_policy(mut policy: Policy, norm: Option<ActionNorm>) -> Self {
         if let Err(e) = policy.compile_native_head() {
             tracing::warn!("the DiT head integrates through libtorch: its native copy failed ({e})");
         }
-        if policy.device() == wog_nn::Device::Cpu {
-            // The vision towers' f32 linears (those not in int8) on oneDNN's prepacked weights.
+        if policy.device() == wog_nn::Device::Cpu && wog_nn::get_num_threads() >= 2 {
+            // The vision towers' f32 linears (those not in int8) on oneDNN's prepacked weights: on two threads the
+            // DINOv2-S tower took 38 ms against 44 (Zen 3, medians of four alternating runs); on one it gained
+            // nothing (62 against 60), so a one-thread process keeps libtorch's linear (BENCHMARKS.md).
             let towers = crate::int8::quantisable_linears(&policy);
             if let Err(e) = towers.iter().filter(|(_, l)| !l.is_int8()).try_for_each(|(_, l)| l.prepack_f32()) {
                 tracing::warn!("the vision towers' linear layers stay on libtorch's linear: {e}");
