@@ -250,12 +250,15 @@ def spread(xs):
 
 def report(raw: dict, a) -> str:
     peaks = raw["peaks_gflops"]
+    profile = ("release profile" if Path(raw["args"]["wog"]).parent.name == "release"
+               else "dev profile, dependencies at opt-level 3")
     md = ["# Inference: one chunk at batch 1, wog beside PyTorch and onnxruntime (issue 14)\n",
-          f"- Machine: {raw['machine']}; no GPU. Date {raw['started']} UTC, commit {raw['commit']} (`wog` dev profile, "
-          f"dependencies at opt-level 3), torch {raw['torch']}. Load average {raw['loadavg_before']:.2f} before, "
+          f"- Machine: {raw['machine']}; no GPU. Date {raw['started']} UTC, commit {raw['commit']} (`wog` {profile}), "
+          f"torch {raw['torch']}. Load average {raw['loadavg_before']:.2f} before, "
           f"{raw['loadavg_after']:.2f} after (nothing else running).",
           f"- Command: `.venv/bin/python bench/inference.py --model {a.model} --checkpoint <a trained run of it> "
-          f"--rounds {a.rounds} --reps {a.reps} --threads {a.threads}`; raw numbers in "
+          f"--rounds {a.rounds} --reps {a.reps} --threads {a.threads}{' --int8' if a.int8 else ''} --wog {a.wog} "
+          f"--loadgen {a.loadgen}`; raw numbers in "
           f"`{Path(a.out).with_suffix('.json').name}`.",
           f"- {a.rounds} rounds, each timing wog, one `wog serve` client, PyTorch and onnxruntime in turn (1 s apart), "
           f"{a.reps} calls per part a round after 2 warm-ups: this VM's speed drifts by tens of percent from minute "
@@ -275,14 +278,19 @@ def report(raw: dict, a) -> str:
         w_dit = [sum(r["wog"][k] for k in steps) for r in rounds]
         t_dit = [sum(r["torch"][k] for k in steps) for r in rounds]
         w_noplan = W([k for k in rounds[0]["wog"] if "without the plan" in k][0])
+        acting = [k for k in rounds[0]["wog"] if "as acting integrates" in k]
         f_dit = sum(flops[k] for k in steps)
         rows = [("vision tower", W("vision tower"), T("vision tower"), flops["vision tower"]),
                 ("projector + LM", W("projector + LM"), T("projector + LM"), flops["projector + LM"]),
                 ("condition embedding", W("condition embedding"), T("condition embedding"), flops["condition embedding"]),
                 ("DiT plan, once a chunk (wog only)", W("DiT plan (once a chunk)"), None, None),
                 (f"DiT, {len(steps)} Euler steps (wog: planned)", w_dit, t_dit, f_dit),
-                (f"DiT, {len(steps)} Euler steps through `velocity` (no plan)", w_noplan, t_dit, f_dit),
-                ("whole chunk", W("whole chunk (TrainedPolicy::act)"), T("whole chunk (act)"), flops["whole chunk (act)"])]
+                (f"DiT, {len(steps)} Euler steps through `velocity` (no plan)", w_noplan, t_dit, f_dit)]
+        if acting:  # the native head (f32 on the CPU), its once-a-chunk part included
+            rows.append((f"DiT, {len(steps)} Euler steps as wog acts (native head, plan included)", W(acting[0]),
+                         t_dit, f_dit))
+        rows.append(("whole chunk", W("whole chunk (TrainedPolicy::act)"), T("whole chunk (act)"),
+                     flops["whole chunk (act)"]))
         md.append(f"\n## {th} thread(s)\n")
         md.append("| part | MFLOP | wog (ms) | wog GFLOP/s (% of f32 peak) | PyTorch (ms) | wog / PyTorch |")
         md.append("|---|---|---|---|---|---|")
@@ -321,7 +329,9 @@ def int8_report(rounds, flops, peak, whole, ort, torch_f32) -> str:
         [r["onnxruntime_int8_ms"] for r in rounds]
     tower = q("vision tower")
     steps = [k for k in rounds[0]["wog_int8"] if k.startswith("DiT Euler step")]
-    dit = [sum(r["wog_int8"][k] for k in steps) + r["wog_int8"]["DiT plan (once a chunk)"] for r in rounds]
+    acting = [k for k in rounds[0]["wog_int8"] if "as acting integrates" in k]
+    dit = [r["wog_int8"][acting[0]] for r in rounds] if acting else \
+        [sum(r["wog_int8"][k] for k in steps) + r["wog_int8"]["DiT plan (once a chunk)"] for r in rounds]
     s1 = [r["serve_int8"]["p50_ms"] for r in rounds]
     ratio = lambda a, b: spread([x / y for x, y in zip(a, b)])  # noqa: E731
     md = ["\n### int8 (`--dtype int8`: the vision tower's linear layers in int8, fbgemm; everything else f32)\n",
@@ -330,7 +340,8 @@ def int8_report(rounds, flops, peak, whole, ort, torch_f32) -> str:
           f"| wog int8, vision tower ({flops['vision tower'] / 1e6:.0f} MFLOP: "
           f"{flops['vision tower'] / med(tower) / 1e6:.0f} GFLOP/s, {100 * flops['vision tower'] / med(tower) / 1e6 / peak:.0f} % "
           f"of the f32 peak) | {spread(tower)} | |",
-          f"| wog int8, DiT plan + {len(steps)} Euler steps | {spread(dit)} | |",
+          f"| wog int8, DiT, {len(steps)} Euler steps as it acts"
+          f"{' (native head, plan included)' if acting else ' (plan + steps)'} | {spread(dit)} | |",
           f"| wog f32, whole chunk | {spread(whole)} | {ratio(qw, whole)} |",
           f"| PyTorch f32 | {spread(torch_f32)} | {ratio(qw, torch_f32)} |",
           f"| PyTorch, vision tower dynamic int8 (`quantize_dynamic`) | {spread(tq)} | {ratio(qw, tq)} |",
