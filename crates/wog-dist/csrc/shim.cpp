@@ -5,6 +5,8 @@
 #include <torch/csrc/distributed/c10d/ProcessGroupGloo.hpp>
 #include <torch/csrc/distributed/c10d/TCPStore.hpp>
 
+#include "wog_shim_guard.h"
+
 #include <chrono>
 #include <cstdlib>
 #include <cstring>
@@ -38,27 +40,7 @@ struct Group {
   std::chrono::milliseconds timeout;
 };
 
-char* dup_str(const std::string& s) {
-  char* out = static_cast<char*>(std::malloc(s.size() + 1));
-  if (out != nullptr) {
-    std::memcpy(out, s.c_str(), s.size() + 1);
-  }
-  return out;
-}
-
-template <typename F>
-char* guarded(F&& f) {
-  try {
-    f();
-    return nullptr;
-  } catch (const c10::Error& e) {
-    return dup_str(e.what_without_backtrace());
-  } catch (const std::exception& e) {
-    return dup_str(e.what());
-  } catch (...) {
-    return dup_str("unknown C++ exception in c10d");
-  }
-}
+using wog_shim::guarded;
 
 std::vector<at::Tensor> tensors_of(void** ptrs, size_t n) {
   std::vector<at::Tensor> out;

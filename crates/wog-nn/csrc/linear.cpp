@@ -7,30 +7,14 @@
 #include <ATen/core/dispatch/Dispatcher.h>
 #include <ATen/core/stack.h>
 
+#include "wog_shim_guard.h"
+
 #include <cstdlib>
-#include <cstring>
-#include <exception>
 #include <string>
 
 namespace {
 
-char* error_string(const char* what) {
-  char* out = static_cast<char*>(std::malloc(std::strlen(what) + 1));
-  if (out) std::strcpy(out, what);
-  return out;
-}
-
-template <class F>
-char* guarded(F&& f) {
-  try {
-    f();
-    return nullptr;
-  } catch (const std::exception& e) {
-    return error_string(e.what());
-  } catch (...) {
-    return error_string("unknown C++ exception");
-  }
-}
+using wog_shim::guarded;
 
 c10::OperatorHandle op(const char* name) {
   return c10::Dispatcher::singleton().findSchemaOrThrow(name, "");

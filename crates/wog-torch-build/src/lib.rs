@@ -91,6 +91,10 @@ pub fn base_build(torch: &Torch) -> cc::Build {
     for inc in &torch.includes {
         b.include(inc);
     }
+    // wog_shim_guard.h: the shims' shared error convention.
+    let own = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("include");
+    println!("cargo:rerun-if-changed={}", own.join("wog_shim_guard.h").display());
+    b.include(own);
     b
 }
 
