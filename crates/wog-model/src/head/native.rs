@@ -38,6 +38,7 @@ pub struct NativeHead {
     /// action_patch · action_dim: the width of one action token before the embedder.
     patch: usize,
     steps: usize,
+    /// The LayerNorms' ε: [0] the affine-free ones (norm1, norm3, the final norm; built with one ε), [1] norm2's.
     eps: [f32; 2],
     x_embedder: DenseLinear,
     /// [tokens, h]
