@@ -168,6 +168,15 @@ impl TrainedPolicy {
                 towers.iter().filter(|(_, l)| l.is_prepacked()).for_each(|(_, l)| l.clear_int8());
             }
         }
+        let towers = crate::int8::quantisable_linears(&policy);
+        let count = |f: fn(&wog_nn::layers::Linear) -> bool| towers.iter().filter(|(_, l)| f(l)).count();
+        let (int8, packed) = (count(|l| l.is_int8()), count(|l| l.is_prepacked()));
+        tracing::info!(
+            "acting path: DiT head {}; vision towers' linear layers: {int8} int8, {packed} f32 on oneDNN's prepacked \
+             weights (at two or more threads), {} f32 through libtorch",
+            if policy.has_native_head() { "native (f32 on the CPU)" } else { "through libtorch" },
+            towers.len() - int8 - packed
+        );
         let s = policy.cfg.vlm.image_size as usize;
         let meta = ServerMetadata {
             model: policy.cfg.name.clone(),
