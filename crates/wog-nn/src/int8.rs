@@ -15,6 +15,7 @@
 //! (BENCHMARKS.md, inference). It is an opt-in inference dtype whose closed-loop effect is measured, never the
 //! default, and never used while training.
 
+use crate::cpu::to_vec;
 use crate::{Device, Kind, NnError, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
@@ -59,10 +60,6 @@ fn channel_min_max(t: &Tensor) -> (Tensor, Tensor) {
     t.detach().to_kind(Kind::Float).reshape([-1, c]).aminmax(Some(0), false)
 }
 
-fn to_vec(t: &Tensor) -> Vec<f32> {
-    Vec::<f32>::try_from(&t.to_kind(Kind::Float).contiguous()).expect("f32 vector")
-}
-
 impl Observer {
     /// Records one call: `x` [.., in] the input, `y` [.., out] the f32 output.
     pub fn record(&mut self, x: &Tensor, y: &Tensor) {
@@ -77,10 +74,10 @@ impl Observer {
 
     pub fn ranges(&self) -> Option<Int8Ranges> {
         self.seen.as_ref().map(|[a, b, c, d]| Int8Ranges {
-            input_min: to_vec(a),
-            input_max: to_vec(b),
-            output_min: to_vec(c),
-            output_max: to_vec(d),
+            input_min: to_vec(a).expect("f32 vector"),
+            input_max: to_vec(b).expect("f32 vector"),
+            output_min: to_vec(c).expect("f32 vector"),
+            output_max: to_vec(d).expect("f32 vector"),
         })
     }
 }

@@ -158,17 +158,16 @@ impl TrainedPolicy {
         if let Err(e) = policy.compile_native_head() {
             tracing::warn!("the DiT head integrates through libtorch: its native copy failed ({e})");
         }
+        let towers = crate::int8::quantisable_linears(&policy);
         if policy.device() == wog_nn::Device::Cpu && wog_nn::get_num_threads() >= 2 {
             // The vision towers' f32 linears (those not in int8) on oneDNN's prepacked weights: on two threads the
             // DINOv2-S tower took 38 ms against 44 (Zen 3, medians of four alternating runs); on one it gained
             // nothing (62 against 60), so a one-thread process keeps libtorch's linear (BENCHMARKS.md).
-            let towers = crate::int8::quantisable_linears(&policy);
             if let Err(e) = towers.iter().filter(|(_, l)| !l.is_int8()).try_for_each(|(_, l)| l.prepack_f32()) {
                 tracing::warn!("the vision towers' linear layers stay on libtorch's linear: {e}");
                 towers.iter().filter(|(_, l)| l.is_prepacked()).for_each(|(_, l)| l.clear_int8());
             }
         }
-        let towers = crate::int8::quantisable_linears(&policy);
         let count = |f: fn(&wog_nn::layers::Linear) -> bool| towers.iter().filter(|(_, l)| f(l)).count();
         let (int8, packed) = (count(|l| l.is_int8()), count(|l| l.is_prepacked()));
         tracing::info!(
@@ -323,8 +322,7 @@ impl TrainedPolicy {
         };
         self.calls.fetch_add(1, Ordering::Relaxed);
         self.rows.fetch_add(obs.len(), Ordering::Relaxed);
-        let flat = Vec::<f32>::try_from(&out.to_kind(Kind::Float).to_device(wog_nn::Device::Cpu).flatten(0, -1))
-            .map_err(wog_nn::NnError::from)?;
+        let flat = wog_nn::cpu::to_vec(&out)?;
         if flat.len() != obs.len() * h * d {
             return Err(PolicyError::Output(format!(
                 "the policy returned {} values, expected {}x{h}x{d}",

@@ -76,8 +76,7 @@ pub fn build(a: CacheArgs<'_>) -> Result<PathBuf> {
             .to_kind(Kind::Float)
             / 255.0;
         let feats = frozen.encode_frames(&x).map_err(|e| err(e.to_string()))?;
-        Vec::<f32>::try_from(&feats.to_kind(Kind::Float).to_device(wog_nn::Device::Cpu).flatten(0, -1))
-            .map_err(|e| err(e.to_string()))
+        wog_nn::cpu::to_vec(&feats).map_err(|e| err(e.to_string()))
     };
     let dir = wog_data::cli::cache_build(
         a.dataset,

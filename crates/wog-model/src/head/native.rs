@@ -58,8 +58,8 @@ pub struct NativeHead {
 enum Cross {
     /// One condition token: the cross-attention's output, whatever the queries. [b, h]
     Constant(Vec<f32>),
-    /// Keys and values [b, m, h] of m condition tokens.
-    KeysValues(Vec<f32>, Vec<f32>, usize),
+    /// Keys and values [b, m, h] of the m condition tokens.
+    KeysValues(Vec<f32>, Vec<f32>),
 }
 
 impl NativeHead {
@@ -201,7 +201,7 @@ impl NativeHead {
                 if m == 1 {
                     Cross::Constant(blk.cross_o.apply(&v))
                 } else {
-                    Cross::KeysValues(blk.cross_k.apply(&condv), v, m)
+                    Cross::KeysValues(blk.cross_k.apply(&condv), v)
                 }
             })
             .collect();
@@ -265,14 +265,15 @@ impl NativeHead {
                             row.iter_mut().zip(cr).for_each(|(a, c)| *a += c);
                         }
                     }
-                    Cross::KeysValues(ck, cv, m) => {
+                    Cross::KeysValues(ck, cv) => {
                         y.copy_from_slice(&hs);
                         cpu::layer_norm(&mut y, h, self.eps[1], Some(&blk.norm2_w), Some(&blk.norm2_b));
-                        let q = blk.cross_q.apply(&y);
+                        // The queries go into `a`, free until the output projection below overwrites it.
+                        blk.cross_q.forward(&y, &mut a);
                         for r in 0..b {
                             let out = &mut att[r * tok * h..(r + 1) * tok * h];
                             let (kr, vr) = (&ck[r * m * h..(r + 1) * m * h], &cv[r * m * h..(r + 1) * m * h]);
-                            cpu::attention(&q[r * tok * h..(r + 1) * tok * h], h, kr, vr, h, tok, *m, heads, hd, out);
+                            cpu::attention(&a[r * tok * h..(r + 1) * tok * h], h, kr, vr, h, tok, m, heads, hd, out);
                         }
                         blk.cross_o.forward(&att, &mut a);
                         hs.iter_mut().zip(&a).for_each(|(x, a)| *x += a);
