@@ -260,6 +260,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-attempts", type=int, default=200, help="give up on a task after this many episodes")
     ap.add_argument("--hold", type=int, default=0, help="expert steps recorded after the first success (default 0)")
     ap.add_argument("--crf", type=int, default=23, help="h264 quality (LeRobot's default is 30; lower is better)")
+    ap.add_argument("--pix-fmt", default="yuv420p", choices=("yuv420p", "yuv444p"),
+                    help="video pixel format: yuv420p (LeRobot's) halves the colour resolution, which blurs a goal "
+                         "marker of a few pixels; yuv444p with --crf 0 is lossless")
     ap.add_argument("--gop", type=int, default=2, help="keyframe interval (LeRobot's default g=2: fast seeking)")
     ap.add_argument("--workers", type=int, default=1, help="tasks generated in parallel processes (default 1)")
     ap.add_argument("--action-free", action="store_true",
@@ -288,7 +291,7 @@ def main(argv=None) -> int:
         shift = simlib.VisualShift.parse(args.shift).name
         writer_features = features(args.action_free, args.size, args.wrist)
         writer = LeRobotV3Writer(args.out, fps=simlib.FPS, features=writer_features, robot_type="sawyer",
-                                 crf=args.crf, gop=args.gop)
+                                 crf=args.crf, gop=args.gop, pix_fmt=args.pix_fmt)
     except (simlib.SimError, DatasetWriteError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -309,6 +312,7 @@ def main(argv=None) -> int:
         "wrist_camera": simlib.WRIST_CAMERA if args.wrist else None,
         "image_size": args.size,
         "fps": simlib.FPS,
+        "video": {"codec": "h264", "pix_fmt": args.pix_fmt, "crf": args.crf, "gop": args.gop},
         "action_free": args.action_free,
         "shift": shift,
         "start_jitter": args.start_jitter,

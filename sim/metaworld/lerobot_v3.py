@@ -140,6 +140,7 @@ class LeRobotV3Writer:
         vcodec: str = "h264",
         crf: int = 23,
         gop: int = 2,
+        pix_fmt: str = "yuv420p",
         chunks_size: int = DEFAULT_CHUNK_SIZE,
         data_files_size_in_mb: float = DEFAULT_DATA_FILE_SIZE_IN_MB,
         video_files_size_in_mb: float = DEFAULT_VIDEO_FILE_SIZE_IN_MB,
@@ -158,6 +159,9 @@ class LeRobotV3Writer:
         self.vcodec = vcodec
         self.crf = crf
         self.gop = gop
+        if pix_fmt not in ("yuv420p", "yuv444p"):
+            raise DatasetWriteError(f"pix_fmt {pix_fmt!r}: expected yuv420p or yuv444p")
+        self.pix_fmt = pix_fmt
         self.chunks_size = chunks_size
         self.data_mb = data_files_size_in_mb
         self.video_mb = video_files_size_in_mb
@@ -184,7 +188,7 @@ class LeRobotV3Writer:
         codec = {"h264": "libx264", "av1": "libsvtav1", "hevc": "libx265"}.get(self.vcodec, self.vcodec)
         c = av.open(str(path), mode="w")
         st = c.add_stream(codec, rate=self.fps)
-        st.width, st.height, st.pix_fmt = w, h, "yuv420p"
+        st.width, st.height, st.pix_fmt = w, h, self.pix_fmt
         st.codec_context.time_base = Fraction(1, self.fps)
         st.options = {"crf": str(self.crf), "g": str(self.gop)}
         if codec == "libx264":
@@ -339,7 +343,7 @@ class LeRobotV3Writer:
                 "video.height": h,
                 "video.width": w,
                 "video.codec": self.vcodec,
-                "video.pix_fmt": "yuv420p",
+                "video.pix_fmt": self.pix_fmt,
                 "video.is_depth_map": False,
                 "video.fps": self.fps,
                 "video.channels": c,

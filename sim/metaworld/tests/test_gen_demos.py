@@ -316,3 +316,26 @@ def test_wrist_records_the_second_camera_frame_for_frame(tmp_path):
     env.close()
     report = json.loads((two / "expert_success.json").read_text())
     assert report["wrist_camera"] == simlib.WRIST_CAMERA
+
+
+def test_lossless_video_records_the_rendered_frames(tmp_path):
+    """--pix-fmt yuv444p --crf 0: the decoded frames are the rendered ones (to the colour conversion's rounding),
+    the goal marker included, where LeRobot's yuv420p at crf 23 halves its colour resolution; info.json and the
+    report say which."""
+    lossy, exact = tmp_path / "lossy", tmp_path / "exact"
+    common = ["--tasks", "reach-v3", "--episodes", "1", "--max-attempts", "3", "--no-progress"]
+    assert gen_demos.main(common + ["--out", str(lossy)]) == 0
+    assert gen_demos.main(common + ["--out", str(exact), "--pix-fmt", "yuv444p", "--crf", "0"]) == 0
+    env = simlib.EpisodeEnv("reach-v3")
+    img, _ = env.reset(simlib.layouts("reach-v3", simlib.TRAIN_SEED)[0])
+    env.close()
+
+    def first(root):
+        with av.open(str(root / "videos/observation.image/chunk-000/file-000.mp4")) as c:
+            return next(iter(c.decode(video=0))).to_ndarray(format="rgb24").astype(int)
+
+    assert np.abs(first(exact) - img).max() <= 3
+    assert np.abs(first(lossy) - img).max() > 50
+    info = json.loads((exact / "meta/info.json").read_text())
+    assert info["features"]["observation.image"]["info"]["video.pix_fmt"] == "yuv444p"
+    assert json.loads((exact / "expert_success.json").read_text())["video"]["pix_fmt"] == "yuv444p"

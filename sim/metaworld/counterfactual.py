@@ -1,0 +1,203 @@
+#!/usr/bin/env python
+"""Which part of the scene does a policy act on? Layouts recombined from training and held-out ones (issue 12's
+diagnostics).
+
+    MUJOCO_GL=egl .venvs/sim/bin/python sim/metaworld/counterfactual.py --checkpoint runs/reach/stage1 \\
+        --task reach-v3 --episodes 40 --view workspace --out runs/reach/counterfactual
+
+A goal task's layout is two positions, its object's and its goal's (rand_vec = [object xyz, goal xyz] for reach,
+push and pick-place). With 20 demonstrations every training layout can be told from the others by its object
+alone, so a policy may learn "this object → that goal" instead of reading the goal marker. Episode i pairs the
+held-out layout i (MT1 seed 1) with training layout j = i mod --train-layouts (MT1 seed 0, the layouts gen_demos.py
+records; the next one if a swap would put object and goal closer than MT1 ever draws them) and runs four recombinations of them, all from the same hand start:
+
+- `held-out`: object i, goal i (the usual evaluation);
+- `new object, trained goal`: object i, goal j — a goal the policy was shown, beside an object it was not;
+- `trained object, new goal`: object j, goal i — the object of a training layout, beside a goal it was not;
+- `training layout`: object j, goal j (how well it fits its own demonstrations).
+
+Per episode: success; the closest approach to the shown goal; and the closest approach to goal j, the goal
+that went with object j in training ("the memorised goal"; for reach the hand's, for push / pick-place the
+object's). A policy that reads the goal succeeds on `new object, trained goal` about as often as on `training
+layout`; one that keys on the object goes towards goal j in `trained object, new goal` instead of goal i.
+
+Serves --checkpoint with `wog serve` (as bench_sim does) and talks to it through the unmodified openpi client.
+Writes <out>/counterfactual.json (every episode) and <out>/counterfactual.md (rates with Wilson 95 % intervals,
+paired differences with bootstrap intervals over layouts).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+
+import bench_sim  # noqa: E402
+import eval as mw_eval  # noqa: E402
+import simlib  # noqa: E402
+import stats  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+CONDITIONS = ("held-out", "new object, trained goal", "trained object, new goal", "training layout")
+SUCCESS_RADIUS = 0.05  # metres: Meta-World's reach / push / pick-place success distance
+# reach / push / pick-place draw layouts until object and goal are this far apart in xy (reset_model's loop, which
+# never ends on a frozen rand_vec that breaks it): a recombination must keep to it too.
+MIN_OBJECT_GOAL_XY = 0.15
+
+
+def compatible(vi: np.ndarray, vj: np.ndarray) -> bool:
+    """Whether layouts vi and vj ([object, goal]) can swap objects: every recombination is a layout MT1 could draw."""
+    return all(np.linalg.norm(o[:2] - g[:2]) >= MIN_OBJECT_GOAL_XY + 1e-6
+               for o, g in ((vi[:3], vj[3:]), (vj[:3], vi[3:]), (vi[:3], vi[3:]), (vj[:3], vj[3:])))
+
+
+def partner(vi: np.ndarray, train_vecs: list[np.ndarray], start: int) -> int:
+    """The first training layout from `start` on (cyclically) whose recombinations with vi are all valid."""
+    n = len(train_vecs)
+    for k in range(n):
+        j = (start + k) % n
+        if compatible(vi, train_vecs[j]):
+            return j
+    raise SystemExit("error: no training layout can swap objects with this held-out layout")
+
+
+def recombined(task_obj, obj: np.ndarray, goal: np.ndarray):
+    """A metaworld Task like `task_obj` whose rand_vec is [obj, goal]."""
+    from metaworld.types import Task
+
+    data = pickle.loads(task_obj.data)
+    data["rand_vec"] = np.concatenate([obj, goal]).astype(np.float64)
+    return Task(env_name=task_obj.env_name, data=pickle.dumps(data))
+
+
+def tracked_point(task: str, obs: np.ndarray) -> np.ndarray:
+    """The point Meta-World's success distance measures: the hand for reach, the object otherwise."""
+    return obs[0:3] if task.startswith("reach") else obs[4:7]
+
+
+def episode(env, client, task, instruction, layout, memorised_goal, execute) -> dict:
+    """One closed-loop episode (eval.run_policy_episode's chunk execution) that also tracks the closest approach to
+    `memorised_goal`."""
+    img, obs = env.reset(layout)
+    plan: list[np.ndarray] = []
+    success, steps = False, 0
+    closest, closest_mem = np.inf, np.inf
+    while steps < env.max_steps:
+        if not plan:
+            reply = client.infer({"observation/image": img, "observation/state": simlib.proprio(obs), "prompt": instruction})
+            plan = [np.clip(a, -1.0, 1.0).astype(np.float32) for a in np.asarray(reply["actions"])[:execute]]
+        obs, _, _, truncated, info = env.step(plan.pop(0))
+        steps += 1
+        closest = min(closest, float(info.get("obj_to_target", np.inf)))
+        closest_mem = min(closest_mem, float(np.linalg.norm(tracked_point(task, obs) - memorised_goal)))
+        if info.get("success", 0.0) > 0.5:
+            success = True
+        if success or truncated:
+            break
+        if not plan:
+            img = env.render()
+    return {"success": success, "steps": steps, "closest": round(closest, 4),
+            "closest_to_memorised": round(closest_mem, 4)}
+
+
+def table(res: dict, n: int) -> str:
+    eps = res["episodes"]
+    lines = [f"# Counterfactual layouts: {res['task']}, {n} episodes a condition",
+             "",
+             f"Checkpoint `{res['checkpoint']}`; held-out layouts MT1 seed {res['eval_seed']} 0–{n - 1}, each paired "
+             f"with a training layout (i mod {res['train_layouts']}, or the next one whose object can swap; MT1 seed "
+             f"{res['train_seed']}).",
+             "",
+             "| condition | success [95 %] | median closest to the shown goal, cm | came within 5 cm of the memorised goal |",
+             "|---|---|---|---|"]
+    for c in CONDITIONS:
+        s = [e["success"] for e in eps[c]]
+        k = int(sum(s))
+        lo, hi = simlib.wilson_interval(k, n)
+        med = 100 * float(np.median([e["closest"] for e in eps[c]]))
+        mem = sum(e["closest_to_memorised"] < SUCCESS_RADIUS for e in eps[c])
+        lines.append(f"| {c} | {k}/{n}, {100 * k / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] | {med:.1f} | {mem}/{n} |")
+    lines += ["", "Paired differences (bootstrap over layouts, 95 %):", ""]
+    for a, b in (("new object, trained goal", "training layout"), ("held-out", "trained object, new goal"),
+                 ("new object, trained goal", "held-out")):
+        d, lo, hi = stats.paired_difference([np.array([[e["success"] for e in eps[a]]], dtype=float)],
+                                            [np.array([[e["success"] for e in eps[b]]], dtype=float)])
+        lines.append(f"- {a} − {b}: {d:+.1f} [{lo:+.1f}, {hi:+.1f}] points")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--task", default="reach-v3", choices=("reach-v3", "push-v3", "pick-place-v3"))
+    ap.add_argument("--episodes", type=int, default=40, help="held-out layouts (each runs in all four conditions)")
+    ap.add_argument("--train-layouts", type=int, default=20, help="how many training layouts the demos used")
+    ap.add_argument("--train-seed", type=int, default=0)
+    ap.add_argument("--eval-seed", type=int, default=simlib.EVAL_SEED)
+    ap.add_argument("--view", default=simlib.DEFAULT_VIEW, choices=sorted(simlib.VIEWS))
+    ap.add_argument("--size", type=int, default=simlib.IMAGE_SIZE)
+    ap.add_argument("--execute", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=1, help="libtorch threads of the server")
+    ap.add_argument("--wog", default=None, help="the wog binary (default: target/debug/wog)")
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+    wog = args.wog or str(Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "debug" / "wog")
+    train = simlib.layouts(args.task, args.train_seed)
+    held = simlib.layouts(args.task, args.eval_seed)
+    if args.train_layouts > len(train) or args.episodes > len(held):
+        print(f"error: MT1 has {len(train)} layouts a seed", file=sys.stderr)
+        return 2
+    instruction = dict(simlib.resolve_tasks(args.task))[args.task]
+    args.out.mkdir(parents=True, exist_ok=True)
+    port = bench_sim.free_port()
+    slog = open(args.out / "serve.log", "w")
+    server = subprocess.Popen([wog, "serve", "--checkpoint", str(args.checkpoint), "--port", str(port), "--resize",
+                               "--threads", str(args.threads)], cwd=ROOT, stdout=slog, stderr=subprocess.STDOUT)
+    try:
+        client = mw_eval.connect("127.0.0.1", port, 180.0)
+        env = simlib.EpisodeEnv(args.task, size=args.size, view_name=args.view)
+        res = {"task": args.task, "checkpoint": str(args.checkpoint), "train_seed": args.train_seed,
+               "eval_seed": args.eval_seed, "train_layouts": args.train_layouts, "view": args.view,
+               "episodes": {c: [] for c in CONDITIONS}}
+        t0 = time.perf_counter()
+        train_vecs = [simlib.layout_vec(t) for t in train[:args.train_layouts]]
+        for i in range(args.episodes):
+            vi = simlib.layout_vec(held[i])
+            if vi.shape != (6,):
+                print(f"error: {args.task}'s layouts are not [object, goal] (rand_vec of {vi.shape[0]})", file=sys.stderr)
+                return 2
+            j = partner(vi, train_vecs, i % args.train_layouts)
+            vj = train_vecs[j]
+            lays = {"held-out": (vi[:3], vi[3:]), "new object, trained goal": (vi[:3], vj[3:]),
+                    "trained object, new goal": (vj[:3], vi[3:]), "training layout": (vj[:3], vj[3:])}
+            for c, (obj, goal) in lays.items():
+                ep = episode(env, client, args.task, instruction, recombined(held[i], obj, goal), vj[3:], args.execute)
+                res["episodes"][c].append({"layout": i, "train_layout": j, **ep})
+            bench_sim.log(f"layout {i + 1}/{args.episodes}: " + ", ".join(
+                f"{c} {'ok' if res['episodes'][c][-1]['success'] else '-'}" for c in CONDITIONS)
+                + f" ({time.perf_counter() - t0:.0f} s)")
+        env.close()
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+        slog.close()
+    (args.out / "counterfactual.json").write_text(json.dumps(res, indent=1))
+    md = table(res, args.episodes)
+    (args.out / "counterfactual.md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

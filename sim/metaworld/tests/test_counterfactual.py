@@ -1,0 +1,45 @@
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import counterfactual  # noqa: E402
+import simlib  # noqa: E402
+
+
+def test_recombined_layout_puts_one_layouts_object_beside_anothers_goal():
+    warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+    a = simlib.layouts("reach-v3", 1)[0]
+    b = simlib.layouts("reach-v3", 0)[3]
+    va, vb = simlib.layout_vec(a), simlib.layout_vec(b)
+    assert np.linalg.norm(va[:3] - vb[:3]) > 0.01 and np.linalg.norm(va[3:] - vb[3:]) > 0.01
+    env = simlib.make_env("reach-v3")
+    env.set_task(counterfactual.recombined(a, va[:3], vb[3:]))
+    obs, _ = env.reset()
+    np.testing.assert_allclose(obs[4:7], va[:3], atol=1e-3)  # the object of layout a
+    np.testing.assert_allclose(obs[36:39], vb[3:], atol=1e-6)  # the goal of layout b
+    env.set_task(counterfactual.recombined(a, vb[:3], va[3:]))
+    obs, _ = env.reset()
+    np.testing.assert_allclose(obs[4:7], vb[:3], atol=1e-3)
+    np.testing.assert_allclose(obs[36:39], va[3:], atol=1e-6)
+    env.close()
+
+
+def test_tracked_point_is_the_hand_for_reach_and_the_object_otherwise():
+    obs = np.arange(39, dtype=float)
+    np.testing.assert_array_equal(counterfactual.tracked_point("reach-v3", obs), [0, 1, 2])
+    np.testing.assert_array_equal(counterfactual.tracked_point("push-v3", obs), [4, 5, 6])
+
+
+def test_partner_skips_training_layouts_a_swap_would_make_impossible():
+    # reach's reset_model redraws until object and goal are 0.15 m apart in xy; on a frozen layout it would loop.
+    vi = np.array([0.0, 0.6, 0.02, 0.0, 0.85, 0.2])
+    close = np.array([0.0, 0.75, 0.02, 0.05, 0.9, 0.2])  # its object 0.10 m from vi's goal
+    far = np.array([0.1, 0.6, 0.02, -0.1, 0.85, 0.2])
+    assert not counterfactual.compatible(vi, close) and counterfactual.compatible(vi, far)
+    assert counterfactual.partner(vi, [close, far], 0) == 1
+    for i, lay in enumerate(simlib.layouts("reach-v3", 1)[:40]):
+        j = counterfactual.partner(simlib.layout_vec(lay), [simlib.layout_vec(t) for t in simlib.layouts("reach-v3", 0)[:20]], i % 20)
+        assert 0 <= j < 20
