@@ -21,6 +21,11 @@ that went with object j in training ("the memorised goal"; for reach the hand's,
 object's). A policy that reads the goal succeeds on `new object, trained goal` about as often as on `training
 layout`; one that keys on the object goes towards goal j in `trained object, new goal` instead of goal i.
 
+With --data (the policy's training dataset), also: does the policy see at evaluation what it was trained on? For
+each training episode, the first chunk the policy returns from the episode's first frame as the dataset stores it
+(decoded from its video) and as the simulator renders it now, each scored against the recorded expert chunk
+(mean squared error over xyz, robot units) beside the dataset-mean action; and how far the two frames differ.
+
 Serves --checkpoint with `wog serve` (as bench_sim does) and talks to it through the unmodified openpi client.
 Writes <out>/counterfactual.json (every episode) and <out>/counterfactual.md (rates with Wilson 95 % intervals,
 paired differences with bootstrap intervals over layouts).
@@ -31,7 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import pickle
 import subprocess
 import sys
 import time
@@ -50,15 +54,9 @@ import stats  # noqa: E402
 ROOT = Path(__file__).resolve().parents[2]
 CONDITIONS = ("held-out", "new object, trained goal", "trained object, new goal", "training layout")
 SUCCESS_RADIUS = 0.05  # metres: Meta-World's reach / push / pick-place success distance
-# reach / push / pick-place draw layouts until object and goal are this far apart in xy (reset_model's loop, which
-# never ends on a frozen rand_vec that breaks it): a recombination must keep to it too.
-MIN_OBJECT_GOAL_XY = 0.15
-
-
 def compatible(vi: np.ndarray, vj: np.ndarray) -> bool:
     """Whether layouts vi and vj ([object, goal]) can swap objects: every recombination is a layout MT1 could draw."""
-    return all(np.linalg.norm(o[:2] - g[:2]) >= MIN_OBJECT_GOAL_XY + 1e-6
-               for o, g in ((vi[:3], vj[3:]), (vj[:3], vi[3:]), (vi[:3], vi[3:]), (vj[:3], vj[3:])))
+    return all(simlib.drawable(o, g) for o, g in ((vi[:3], vj[3:]), (vj[:3], vi[3:]), (vi[:3], vi[3:]), (vj[:3], vj[3:])))
 
 
 def partner(vi: np.ndarray, train_vecs: list[np.ndarray], start: int) -> int:
@@ -69,15 +67,6 @@ def partner(vi: np.ndarray, train_vecs: list[np.ndarray], start: int) -> int:
         if compatible(vi, train_vecs[j]):
             return j
     raise SystemExit("error: no training layout can swap objects with this held-out layout")
-
-
-def recombined(task_obj, obj: np.ndarray, goal: np.ndarray):
-    """A metaworld Task like `task_obj` whose rand_vec is [obj, goal]."""
-    from metaworld.types import Task
-
-    data = pickle.loads(task_obj.data)
-    data["rand_vec"] = np.concatenate([obj, goal]).astype(np.float64)
-    return Task(env_name=task_obj.env_name, data=pickle.dumps(data))
 
 
 def tracked_point(task: str, obs: np.ndarray) -> np.ndarray:
@@ -108,6 +97,54 @@ def episode(env, client, task, instruction, layout, memorised_goal, execute) -> 
             img = env.render()
     return {"success": success, "steps": steps, "closest": round(closest, 4),
             "closest_to_memorised": round(closest_mem, 4)}
+
+
+def first_frames(data: Path, task: str, episodes: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(first decoded frame [H, W, 3] uint8, first 16 recorded actions [16, 4]) of each of the first `episodes`
+    episodes of the LeRobot v3.0 dataset `data` (one task, one video file: what gen_demos.py writes)."""
+    import av
+    import pyarrow.parquet as pq
+
+    rows = pq.read_table(sorted(data.glob("data/*/*.parquet"))[0], columns=["index", "episode_index", "action"]).to_pydict()
+    starts: dict[int, int] = {}
+    actions: dict[int, list] = {}
+    for idx, ep, a in zip(rows["index"], rows["episode_index"], rows["action"]):
+        starts.setdefault(ep, idx)
+        actions.setdefault(ep, []).append(a)
+    with av.open(str(sorted(data.glob("videos/observation.image/*/*.mp4"))[0])) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    return [(frames[starts[ep]], np.asarray(actions[ep][:16], dtype=np.float32)) for ep in sorted(starts)[:episodes]]
+
+
+def frame_check(env, client, task, instruction, train, data: Path, n: int) -> dict:
+    """The first chunk from each training episode's stored (decoded) and rendered first frame, against the expert."""
+    stored = first_frames(data, task, n)
+    mean_action = np.mean(np.concatenate([a for _, a in stored]), axis=0)
+    out = {"decoded": [], "rendered": [], "mean_action": [], "pixel_mean_abs": [], "pixel_max_abs": []}
+    for j, (frame, expert) in enumerate(stored):
+        render, obs = env.reset(train[j])
+        for name, img in (("decoded", frame), ("rendered", render)):
+            a = np.asarray(client.infer({"observation/image": img, "observation/state": simlib.proprio(obs),
+                                         "prompt": instruction})["actions"])[:len(expert)]
+            out[name].append(float(np.mean((a[:, :3] - expert[:, :3]) ** 2)))
+        out["mean_action"].append(float(np.mean((mean_action[:3] - expert[:, :3]) ** 2)))
+        d = np.abs(frame.astype(int) - render.astype(int))
+        out["pixel_mean_abs"].append(float(d.mean()))
+        out["pixel_max_abs"].append(int(d.max()))
+    return out
+
+
+def frame_table(fc: dict) -> str:
+    m = {k: float(np.mean(v)) for k, v in fc.items()}
+    return "\n".join([
+        "", f"Training episodes' first frames ({len(fc['decoded'])} episodes): the first chunk against the expert's "
+        "(MSE over xyz, robot units)", "",
+        "| frame the policy is given | chunk MSE |", "|---|---|",
+        f"| as the dataset stores it (decoded video; what training saw) | {m['decoded']:.4f} |",
+        f"| as the simulator renders it (what evaluation sends) | {m['rendered']:.4f} |",
+        f"| (the mean first chunk of the training episodes, for scale) | {m['mean_action']:.4f} |", "",
+        f"The two frames differ by {m['pixel_mean_abs']:.2f} grey levels on average, up to "
+        f"{max(fc['pixel_max_abs'])}.", ""])
 
 
 def table(res: dict, n: int) -> str:
@@ -149,6 +186,8 @@ def main(argv=None) -> int:
     ap.add_argument("--execute", type=int, default=8)
     ap.add_argument("--threads", type=int, default=1, help="libtorch threads of the server")
     ap.add_argument("--wog", default=None, help="the wog binary (default: target/debug/wog)")
+    ap.add_argument("--data", type=Path, default=None,
+                    help="the policy's training dataset: also compare its stored first frames with fresh renders")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
@@ -170,6 +209,9 @@ def main(argv=None) -> int:
         res = {"task": args.task, "checkpoint": str(args.checkpoint), "train_seed": args.train_seed,
                "eval_seed": args.eval_seed, "train_layouts": args.train_layouts, "view": args.view,
                "episodes": {c: [] for c in CONDITIONS}}
+        if args.data is not None:
+            res["frame_check"] = frame_check(env, client, args.task, instruction, train, args.data, args.train_layouts)
+            print(frame_table(res["frame_check"]), flush=True)
         t0 = time.perf_counter()
         train_vecs = [simlib.layout_vec(t) for t in train[:args.train_layouts]]
         for i in range(args.episodes):
@@ -182,7 +224,7 @@ def main(argv=None) -> int:
             lays = {"held-out": (vi[:3], vi[3:]), "new object, trained goal": (vi[:3], vj[3:]),
                     "trained object, new goal": (vj[:3], vi[3:]), "training layout": (vj[:3], vj[3:])}
             for c, (obj, goal) in lays.items():
-                ep = episode(env, client, args.task, instruction, recombined(held[i], obj, goal), vj[3:], args.execute)
+                ep = episode(env, client, args.task, instruction, simlib.recombined(held[i], obj, goal), vj[3:], args.execute)
                 res["episodes"][c].append({"layout": i, "train_layout": j, **ep})
             bench_sim.log(f"layout {i + 1}/{args.episodes}: " + ", ".join(
                 f"{c} {'ok' if res['episodes'][c][-1]['success'] else '-'}" for c in CONDITIONS)
@@ -193,7 +235,7 @@ def main(argv=None) -> int:
         server.wait(timeout=30)
         slog.close()
     (args.out / "counterfactual.json").write_text(json.dumps(res, indent=1))
-    md = table(res, args.episodes)
+    md = table(res, args.episodes) + (frame_table(res["frame_check"]) if "frame_check" in res else "")
     (args.out / "counterfactual.md").write_text(md)
     print(md)
     return 0

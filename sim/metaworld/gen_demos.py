@@ -189,6 +189,7 @@ class TaskJob:
     size: int
     start_jitter: float = 0.0
     wrist: bool = False
+    object_cycle: int = 0
 
 
 def generate_task(job: TaskJob) -> tuple[dict, list[dict]]:
@@ -202,9 +203,18 @@ def generate_task(job: TaskJob) -> tuple[dict, list[dict]]:
     kept, tried, frames, render_s = [], 0, 0, 0.0
     sources, failures = [], []
     for seed in fill_seeds(job.train_seed, job.eval_seed):
-        for li, layout in enumerate(simlib.layouts(task, seed)):
+        seed_layouts = simlib.layouts(task, seed)
+        for li, layout in enumerate(seed_layouts):
             if len(kept) >= episodes or tried >= job.max_attempts:
                 break
+            if job.object_cycle > 0:
+                # The object of layout li mod K beside the goal of layout li: K objects, each seen with several
+                # goals, so the object does not tell a demo's goal (layouts MT1 would not draw are skipped).
+                obj = simlib.layout_vec(seed_layouts[li % job.object_cycle])[:3]
+                goal = simlib.layout_vec(layout)[3:]
+                if not simlib.drawable(obj, goal):
+                    continue
+                layout = simlib.recombined(layout, obj, goal)
             # Pass 1 without rendering (physics only, fast): failed layouts cost no frames.
             # Expert and simulator are deterministic, so pass 2 replays the same episode.
             ep_seed = seed * 100_003 + li
@@ -223,7 +233,8 @@ def generate_task(job: TaskJob) -> tuple[dict, list[dict]]:
                 print(f"  {task}: {len(kept)}/{episodes} demos ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
             frames += ep["steps"]
             sources.append({"seed": seed, "layout": li, "steps": ep["steps"], "success_step": ep["success_step"],
-                            "start": [round(float(v), 4) for v in ep["start"]]})
+                            "start": [round(float(v), 4) for v in ep["start"]],
+                            **({"object_layout": li % job.object_cycle} if job.object_cycle > 0 else {})})
         if len(kept) >= episodes or tried >= job.max_attempts:
             break
     env.close()
@@ -277,6 +288,9 @@ def main(argv=None) -> int:
                          "before the expert runs (default 0: every demo starts from the home pose)")
     ap.add_argument("--wrist", action="store_true",
                     help=f"also record the second camera ({simlib.WRIST_CAMERA}, fixed to the hand) as {simlib.WRIST_KEY}")
+    ap.add_argument("--object-cycle", type=int, default=0, metavar="K",
+                    help="goal tasks (reach, push, pick-place): demo i takes layout i's goal beside layout (i mod K)'s "
+                         "object, so K object positions each appear with several goals (default 0: the layouts as drawn)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     if args.seed == args.eval_seed:
@@ -316,12 +330,13 @@ def main(argv=None) -> int:
         "action_free": args.action_free,
         "shift": shift,
         "start_jitter": args.start_jitter,
+        "object_cycle": args.object_cycle,
         "tasks": {},
     }
     t_all = time.perf_counter()
     jobs = [
         TaskJob(task, instr, args.episodes, args.seed, args.eval_seed, args.max_attempts, args.hold,
-                not args.no_progress, shift, args.view, args.size, args.start_jitter, args.wrist)
+                not args.no_progress, shift, args.view, args.size, args.start_jitter, args.wrist, args.object_cycle)
         for task, instr in tasks
     ]
     if args.workers > 1:

@@ -110,6 +110,28 @@ def layout_vec(task_obj) -> np.ndarray:
     return np.asarray(pickle.loads(task_obj.data)["rand_vec"], dtype=np.float64)
 
 
+# reach / push / pick-place draw layouts until object and goal are this far apart in xy (reset_model's loop, which
+# never ends on a frozen rand_vec that breaks it): a recombined layout must keep to it too.
+MIN_OBJECT_GOAL_XY = 0.15
+
+
+def recombined(task_obj, obj: np.ndarray, goal: np.ndarray):
+    """A metaworld Task like `task_obj` (a goal task's: rand_vec = [object xyz, goal xyz]) whose rand_vec is
+    [obj, goal]."""
+    from metaworld.types import Task
+
+    data = pickle.loads(task_obj.data)
+    if np.asarray(data["rand_vec"]).shape != (6,):
+        raise SimError(f"{task_obj.env_name}: its layouts are not [object xyz, goal xyz]")
+    data["rand_vec"] = np.concatenate([obj, goal]).astype(np.float64)
+    return Task(env_name=task_obj.env_name, data=pickle.dumps(data))
+
+
+def drawable(obj: np.ndarray, goal: np.ndarray) -> bool:
+    """Whether MT1 could draw this object beside this goal (MIN_OBJECT_GOAL_XY apart in xy)."""
+    return bool(np.linalg.norm(obj[:2] - goal[:2]) >= MIN_OBJECT_GOAL_XY + 1e-6)
+
+
 def make_env(task: str):
     """A fresh Meta-World v3 env of `task` (goal-observable MT1 flavour once a layout is set)."""
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS

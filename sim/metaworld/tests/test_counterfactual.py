@@ -16,11 +16,11 @@ def test_recombined_layout_puts_one_layouts_object_beside_anothers_goal():
     va, vb = simlib.layout_vec(a), simlib.layout_vec(b)
     assert np.linalg.norm(va[:3] - vb[:3]) > 0.01 and np.linalg.norm(va[3:] - vb[3:]) > 0.01
     env = simlib.make_env("reach-v3")
-    env.set_task(counterfactual.recombined(a, va[:3], vb[3:]))
+    env.set_task(simlib.recombined(a, va[:3], vb[3:]))
     obs, _ = env.reset()
     np.testing.assert_allclose(obs[4:7], va[:3], atol=1e-3)  # the object of layout a
     np.testing.assert_allclose(obs[36:39], vb[3:], atol=1e-6)  # the goal of layout b
-    env.set_task(counterfactual.recombined(a, vb[:3], va[3:]))
+    env.set_task(simlib.recombined(a, vb[:3], va[3:]))
     obs, _ = env.reset()
     np.testing.assert_allclose(obs[4:7], vb[:3], atol=1e-3)
     np.testing.assert_allclose(obs[36:39], va[3:], atol=1e-6)
@@ -43,3 +43,20 @@ def test_partner_skips_training_layouts_a_swap_would_make_impossible():
     for i, lay in enumerate(simlib.layouts("reach-v3", 1)[:40]):
         j = counterfactual.partner(simlib.layout_vec(lay), [simlib.layout_vec(t) for t in simlib.layouts("reach-v3", 0)[:20]], i % 20)
         assert 0 <= j < 20
+
+
+def test_first_frames_are_each_episodes_stored_first_frame_and_chunk(tmp_path):
+    import gen_demos
+
+    out = tmp_path / "ll"
+    assert gen_demos.main(["--tasks", "reach-v3", "--episodes", "2", "--pix-fmt", "yuv444p", "--crf", "0",
+                           "--no-progress", "--out", str(out)]) == 0
+    got = counterfactual.first_frames(out, "reach-v3", 2)
+    env = simlib.EpisodeEnv("reach-v3")
+    expert = simlib.expert_policy("reach-v3")
+    for (frame, actions), lay in zip(got, simlib.layouts("reach-v3", 0)[:2]):
+        img, obs = env.reset(lay)
+        assert np.abs(frame.astype(int) - img.astype(int)).max() <= 3
+        assert actions.shape == (16, 4)
+        np.testing.assert_allclose(actions[0], np.clip(expert.get_action(obs), -1, 1), atol=1e-6)
+    env.close()

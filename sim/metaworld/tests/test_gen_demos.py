@@ -339,3 +339,25 @@ def test_lossless_video_records_the_rendered_frames(tmp_path):
     info = json.loads((exact / "meta/info.json").read_text())
     assert info["features"]["observation.image"]["info"]["video.pix_fmt"] == "yuv444p"
     assert json.loads((exact / "expert_success.json").read_text())["video"]["pix_fmt"] == "yuv444p"
+
+
+def test_object_cycle_shows_each_object_with_several_goals(tmp_path):
+    """--object-cycle K: demo i's goal is layout i's, its object layout (i mod K)'s (layouts MT1 would not draw are
+    skipped), recorded in the report; the expert still succeeds on every kept demo."""
+    out = tmp_path / "oc"
+    assert gen_demos.main(["--tasks", "reach-v3", "--episodes", "4", "--object-cycle", "2", "--size", "64",
+                           "--no-progress", "--out", str(out)]) == 0
+    rep = json.loads((out / "expert_success.json").read_text())
+    assert rep["object_cycle"] == 2
+    eps = rep["tasks"]["reach-v3"]["episodes"]
+    lays = simlib.layouts("reach-v3", simlib.TRAIN_SEED)
+    assert len(eps) == 4 and [e["object_layout"] for e in eps] == [e["layout"] % 2 for e in eps]
+    rows = pq.read_table(out / "data/chunk-000/file-000.parquet").to_pydict()
+    first = {}
+    for ep, state in zip(rows["episode_index"], rows["observation.environment_state"]):
+        first.setdefault(ep, np.asarray(state))
+    for k, e in enumerate(eps):
+        obj = simlib.layout_vec(lays[e["object_layout"]])[:3]
+        goal = simlib.layout_vec(lays[e["layout"]])[3:]
+        np.testing.assert_allclose(first[k][4:7], obj, atol=1e-3)
+        np.testing.assert_allclose(first[k][36:39], goal, atol=1e-6)
