@@ -75,28 +75,15 @@ def tracked_point(task: str, obs: np.ndarray) -> np.ndarray:
 
 
 def episode(env, client, task, instruction, layout, memorised_goal, execute) -> dict:
-    """One closed-loop episode (eval.run_policy_episode's chunk execution) that also tracks the closest approach to
-    `memorised_goal`."""
-    img, obs = env.reset(layout)
-    plan: list[np.ndarray] = []
-    success, steps = False, 0
-    closest, closest_mem = np.inf, np.inf
-    while steps < env.max_steps:
-        if not plan:
-            reply = client.infer({"observation/image": img, "observation/state": simlib.proprio(obs), "prompt": instruction})
-            plan = [np.clip(a, -1.0, 1.0).astype(np.float32) for a in np.asarray(reply["actions"])[:execute]]
-        obs, _, _, truncated, info = env.step(plan.pop(0))
-        steps += 1
-        closest = min(closest, float(info.get("obj_to_target", np.inf)))
-        closest_mem = min(closest_mem, float(np.linalg.norm(tracked_point(task, obs) - memorised_goal)))
-        if info.get("success", 0.0) > 0.5:
-            success = True
-        if success or truncated:
-            break
-        if not plan:
-            img = env.render()
-    return {"success": success, "steps": steps, "closest": round(closest, 4),
-            "closest_to_memorised": round(closest_mem, 4)}
+    """One closed-loop episode as eval.py runs it, also tracking the closest approach to `memorised_goal`."""
+    closest_mem = [np.inf]
+
+    def watch(obs):
+        closest_mem[0] = min(closest_mem[0], float(np.linalg.norm(tracked_point(task, obs) - memorised_goal)))
+
+    ep = mw_eval.run_policy_episode(env, client, instruction, layout, execute, False, False, on_step=watch)
+    return {"success": ep["success"], "steps": ep["steps"], "closest": ep["closest"],
+            "closest_to_memorised": round(closest_mem[0], 4)}
 
 
 def first_frames(data: Path, task: str, episodes: int) -> list[tuple[np.ndarray, np.ndarray]]:

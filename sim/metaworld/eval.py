@@ -56,9 +56,11 @@ def connect(host: str, port: int, timeout_s: float, api_key: str | None = None):
             time.sleep(0.5)
 
 
-def run_policy_episode(env, client, instruction, layout, execute, send_env_state, record, privileged=False) -> dict:
+def run_policy_episode(env, client, instruction, layout, execute, send_env_state, record, privileged=False,
+                       on_step=None) -> dict:
     """One closed-loop episode. `privileged`: the server's policy takes the 39-D environment observation as its
-    state (the privileged-state oracle, announced by metadata state_dim == 39): it goes out as observation/state."""
+    state (the privileged-state oracle, announced by metadata state_dim == 39): it goes out as observation/state.
+    `on_step(obs)`, when given, sees the observation after every step (a diagnostic's own measurements)."""
     img, obs = env.reset(layout)
     first = obs
     frames = [img] if record else []
@@ -87,6 +89,8 @@ def run_policy_episode(env, client, instruction, layout, execute, send_env_state
             plan = [np.clip(a, -1.0, 1.0).astype(np.float32) for a in actions[:execute]]
         obs, _, _, truncated, info = env.step(plan.pop(0))
         steps += 1
+        if on_step is not None:
+            on_step(obs)
         closest = min(closest, float(info.get("obj_to_target", np.inf)))
         if info.get("success", 0.0) > 0.5:
             success = True
