@@ -303,6 +303,12 @@ def main(argv=None) -> int:
     try:
         tasks = simlib.resolve_tasks(args.tasks)
         shift = simlib.VisualShift.parse(args.shift).name
+        if args.object_cycle < 0:
+            raise simlib.SimError("--object-cycle must be >= 0")
+        for task, _ in tasks if args.object_cycle > 0 else ():
+            if simlib.layout_vec(simlib.layouts(task, args.seed)[0]).shape != (6,):
+                raise simlib.SimError(f"--object-cycle: {task}'s layouts are not [object xyz, goal xyz] "
+                                      "(reach, push, pick-place are)")
         writer_features = features(args.action_free, args.size, args.wrist)
         writer = LeRobotV3Writer(args.out, fps=simlib.FPS, features=writer_features, robot_type="sawyer",
                                  crf=args.crf, gop=args.gop, pix_fmt=args.pix_fmt)

@@ -361,3 +361,9 @@ def test_object_cycle_shows_each_object_with_several_goals(tmp_path):
         goal = simlib.layout_vec(lays[e["layout"]])[3:]
         np.testing.assert_allclose(first[k][4:7], obj, atol=1e-3)
         np.testing.assert_allclose(first[k][36:39], goal, atol=1e-6)
+
+
+def test_object_cycle_refuses_tasks_without_an_object_and_a_goal(tmp_path, capsys):
+    assert gen_demos.main(["--tasks", "door-open-v3", "--episodes", "1", "--object-cycle", "2", "--no-progress",
+                           "--out", str(tmp_path / "d")]) == 2
+    assert "not [object xyz, goal xyz]" in capsys.readouterr().err
