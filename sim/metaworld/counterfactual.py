@@ -86,7 +86,7 @@ def episode(env, client, task, instruction, layout, memorised_goal, execute) -> 
             "closest_to_memorised": round(closest_mem[0], 4)}
 
 
-def first_frames(data: Path, task: str, episodes: int) -> list[tuple[np.ndarray, np.ndarray]]:
+def first_frames(data: Path, episodes: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """(first decoded frame [H, W, 3] uint8, first 16 recorded actions [16, 4]) of each of the first `episodes`
     episodes of the LeRobot v3.0 dataset `data` (one task, one video file: what gen_demos.py writes)."""
     import av
@@ -103,9 +103,9 @@ def first_frames(data: Path, task: str, episodes: int) -> list[tuple[np.ndarray,
     return [(frames[starts[ep]], np.asarray(actions[ep][:16], dtype=np.float32)) for ep in sorted(starts)[:episodes]]
 
 
-def frame_check(env, client, task, instruction, train, data: Path, n: int) -> dict:
+def frame_check(env, client, instruction, train, data: Path, n: int) -> dict:
     """The first chunk from each training episode's stored (decoded) and rendered first frame, against the expert."""
-    stored = first_frames(data, task, n)
+    stored = first_frames(data, n)
     mean_action = np.mean(np.concatenate([a for _, a in stored]), axis=0)
     out = {"decoded": [], "rendered": [], "mean_action": [], "pixel_mean_abs": [], "pixel_max_abs": []}
     for j, (frame, expert) in enumerate(stored):
@@ -197,7 +197,7 @@ def main(argv=None) -> int:
                "eval_seed": args.eval_seed, "train_layouts": args.train_layouts, "view": args.view,
                "episodes": {c: [] for c in CONDITIONS}}
         if args.data is not None:
-            res["frame_check"] = frame_check(env, client, args.task, instruction, train, args.data, args.train_layouts)
+            res["frame_check"] = frame_check(env, client, instruction, train, args.data, args.train_layouts)
             print(frame_table(res["frame_check"]), flush=True)
         t0 = time.perf_counter()
         train_vecs = [simlib.layout_vec(t) for t in train[:args.train_layouts]]

@@ -51,7 +51,7 @@ def test_first_frames_are_each_episodes_stored_first_frame_and_chunk(tmp_path):
     out = tmp_path / "ll"
     assert gen_demos.main(["--tasks", "reach-v3", "--episodes", "2", "--pix-fmt", "yuv444p", "--crf", "0",
                            "--no-progress", "--out", str(out)]) == 0
-    got = counterfactual.first_frames(out, "reach-v3", 2)
+    got = counterfactual.first_frames(out, 2)
     env = simlib.EpisodeEnv("reach-v3")
     expert = simlib.expert_policy("reach-v3")
     for (frame, actions), lay in zip(got, simlib.layouts("reach-v3", 0)[:2]):
