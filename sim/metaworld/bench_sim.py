@@ -23,6 +23,7 @@ Steps (each skipped when its output already exists, so an interrupted run contin
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import socket
@@ -97,6 +98,25 @@ def train(wog: str, preset: str, out: Path, steps: int, seed: int, data: Path, e
     return secs
 
 
+@contextlib.contextmanager
+def serving(wog: str, ckpt: Path, log: Path, threads: int = 0, sample_noise: float | None = None):
+    """`wog serve` on `ckpt` at a free local port for the duration of the block; yields the port. The server's output
+    goes to `log`. --resize: a policy whose tower takes another size than the data's (model_patch.vlm.image_size) was
+    trained on frames resized to it; the server resizes the rendered frames the same way (a no-op at equal sizes)."""
+    port = free_port()
+    args = ["--resize"] + (["--threads", str(threads)] if threads else [])
+    if sample_noise is not None:
+        args += ["--sample-noise", str(sample_noise)]
+    with open(log, "w") as slog:
+        server = subprocess.Popen([wog, "serve", "--checkpoint", str(ckpt), "--port", str(port), *args], cwd=ROOT,
+                                  stdout=slog, stderr=subprocess.STDOUT)
+        try:
+            yield port
+        finally:
+            server.terminate()
+            server.wait(timeout=30)
+
+
 def evaluate(wog: str, ckpt: Path | None, out: Path, args) -> dict:
     """Serves `ckpt` (None: the scripted experts) and runs eval.py; returns its results.json."""
     if (out / "results.json").exists():
@@ -109,25 +129,16 @@ def evaluate(wog: str, ckpt: Path | None, out: Path, args) -> dict:
         cmd += ["--size", str(args.size)]
     if getattr(args, "wrist", False):
         cmd += ["--wrist"]
+    if getattr(args, "execute", None):
+        cmd += ["--execute", str(args.execute)]
     env = {"MUJOCO_GL": "egl"}
     if ckpt is None:
         run(cmd + ["--expert"], out.parent / f"{out.name}.eval.log", env=env)
     else:
-        port = free_port()
-        slog = open(out.parent / f"{out.name}.serve.log", "w")
-        # --resize: a policy whose tower takes another size than the data's (model_patch.vlm.image_size) was trained
-        # on frames resized to it; the server resizes the rendered frames the same way (a no-op at equal sizes).
-        serve_args = ["--resize"] + (["--threads", str(args.threads)] if getattr(args, "threads", 0) else [])
-        if getattr(args, "sample_noise", None) is not None:
-            serve_args += ["--sample-noise", str(args.sample_noise)]
-        server = subprocess.Popen([wog, "serve", "--checkpoint", str(ckpt), "--port", str(port), *serve_args], cwd=ROOT,
-                                  stdout=slog, stderr=subprocess.STDOUT)
-        try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with serving(wog, ckpt, out.parent / f"{out.name}.serve.log", getattr(args, "threads", 0),
+                     getattr(args, "sample_noise", None)) as port:
             run(cmd + ["--port", str(port)], out.parent / f"{out.name}.eval.log", env=env)
-        finally:
-            server.terminate()
-            server.wait(timeout=30)
-            slog.close()
     return json.loads((out / "results.json").read_text())
 
 
@@ -408,6 +419,8 @@ def main() -> None:
     ap.add_argument("--sample-noise", type=float, default=None,
                     help="scale of the flow's initial noise when serving (default: the checkpoint's, 1; 0 = deterministic)")
     ap.add_argument("--threads", type=int, default=1, help="libtorch threads per training run and per server")
+    ap.add_argument("--execute", type=int, default=None,
+                    help="actions executed per chunk before re-planning (default: eval.py's, 8 of the 16)")
     ap.add_argument("--wrist", action="store_true",
                     help=f"train and evaluate with the data's second camera ({WRIST_KEY}, gen_demos.py --wrist): "
                     "vlm.cameras = 2")

@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 import warnings
@@ -186,11 +185,7 @@ def main(argv=None) -> int:
         return 2
     instruction = dict(simlib.resolve_tasks(args.task))[args.task]
     args.out.mkdir(parents=True, exist_ok=True)
-    port = bench_sim.free_port()
-    slog = open(args.out / "serve.log", "w")
-    server = subprocess.Popen([wog, "serve", "--checkpoint", str(args.checkpoint), "--port", str(port), "--resize",
-                               "--threads", str(args.threads)], cwd=ROOT, stdout=slog, stderr=subprocess.STDOUT)
-    try:
+    with bench_sim.serving(wog, args.checkpoint, args.out / "serve.log", args.threads) as port:
         client = mw_eval.connect("127.0.0.1", port, 180.0)
         env = simlib.EpisodeEnv(args.task, size=args.size, view_name=args.view)
         res = {"task": args.task, "checkpoint": str(args.checkpoint), "train_seed": args.train_seed,
@@ -217,10 +212,6 @@ def main(argv=None) -> int:
                 f"{c} {'ok' if res['episodes'][c][-1]['success'] else '-'}" for c in CONDITIONS)
                 + f" ({time.perf_counter() - t0:.0f} s)")
         env.close()
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
-        slog.close()
     (args.out / "counterfactual.json").write_text(json.dumps(res, indent=1))
     md = table(res, args.episodes) + (frame_table(res["frame_check"]) if "frame_check" in res else "")
     (args.out / "counterfactual.md").write_text(md)
