@@ -8,7 +8,10 @@ these flatten.
         --offline-data /work/data/mw10x4-eval --eval-episodes 3 --out results/curves
 
 Runs need `run.save_every` checkpoints (`step-*`); each checkpoint's numbers are cached beside it
-(`offline.json`, `eval/`), so an interrupted call continues. Writes <out>/curves.json and <out>/curves.png.
+(`offline.json`, `eval-N/`), so an interrupted call continues. A run started from another (`run.init_from`: stage
+II from stage I) is drawn at total optimizer steps; a run named `*stage1*` gets no closed loop (it acts from the true
+future, which a deployed policy does not see). The closed loop shows the policy the held-out demos' camera view and
+side (`--offline-data`, recorded as the training data were). Writes <out>/curves.json and <out>/curves.png.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import argparse
 import json
 import os
 import sys
+import tomllib
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -33,6 +37,22 @@ def checkpoints(run: Path) -> list[tuple[int, Path]]:
         if p.is_dir() and (p / "model.safetensors").exists():
             out.append((int(p.name.split("-")[1]), p))
     return out
+
+
+def steps_before(run: Path) -> int:
+    """Optimizer steps the run's weights had taken before it started: a stage II run (`run.init_from` in its
+    resolved config) continues its stage I run's last checkpoint, so its curve is drawn at total steps."""
+    cfg = run / "config.resolved.toml"
+    if not cfg.exists():
+        return 0
+    init = tomllib.loads(cfg.read_text()).get("run", {}).get("init_from")
+    if not init:
+        return 0
+    init = Path(init)
+    if init.name.startswith("step-"):  # a checkpoint folder: <run>/checkpoints/step-N
+        return int(init.name.split("-")[1]) + steps_before(init.parent.parent)
+    done = checkpoints(init)
+    return done[-1][0] + steps_before(init) if done else 0
 
 
 def train_loss(run: Path, every: int = 50) -> list[tuple[int, float]]:
@@ -102,29 +122,38 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--title", default="Meta-World learning curves")
     ap.add_argument("--wog", default=None)
+    ap.add_argument("--threads", type=int, default=0, help="libtorch threads of each evaluation's server (0: its default)")
     args = ap.parse_args()
     wog = args.wog or str(Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "debug" / "wog")
     tasks = ",".join(t for t, _ in simlib.resolve_tasks(args.tasks))
-    ev = argparse.Namespace(tasks=tasks, eval_episodes=args.eval_episodes, shifts="none", videos=0)
+    # The closed loop shows the policy what its data showed: the held-out demos' camera view, side and cameras.
+    view, size = bench_sim.data_recording(args.offline_data)
+    ev = argparse.Namespace(tasks=tasks, eval_episodes=args.eval_episodes, shifts="none", videos=0, view=view,
+                            size=size, wrist=bench_sim.data_has(args.offline_data, bench_sim.WRIST_KEY),
+                            threads=args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     curves = {}
     for spec in args.run:
         name, run = spec.split("=", 1)
         run = Path(run)
+        stage1 = "stage1" in name
+        before = steps_before(run)
         pts = []
         for step, ck in checkpoints(run):
-            bench_sim.log(f"{name} step {step}: held-out losses")
+            bench_sim.log(f"{name} step {before + step}: held-out losses")
             m = bench_sim.offline(wog, ck, args.offline_data, ck / "offline.json", args.offline_batches)
-            p = {"step": step, "flow_from_z": m["flow_from_z"], "flow_with_future": m.get("flow_with_future")}
-            if args.eval_episodes > 0:
-                bench_sim.log(f"{name} step {step}: closed loop ({args.eval_episodes} episodes per task)")
+            p = {"step": before + step, "flow_from_z": m["flow_from_z"], "flow_with_future": m.get("flow_with_future")}
+            # Stage I acts from the true future's conditions, which a deployed policy does not have: no closed loop.
+            if args.eval_episodes > 0 and not stage1:
+                bench_sim.log(f"{name} step {before + step}: closed loop ({args.eval_episodes} episodes per task)")
                 r = bench_sim.evaluate(wog, ck, ck / f"eval-{args.eval_episodes}", ev)["conditions"]["none"]
                 k = sum(t["successes"] for t in r["tasks"].values())
                 n = sum(t["episodes"] for t in r["tasks"].values())
                 p.update(success=k / n, episodes=n, ci95=list(simlib.wilson_interval(k, n)),
                          per_task={t: v["rate"] for t, v in r["tasks"].items()})
             pts.append(p)
-        curves[name] = {"run": str(run), "stage1": "stage1" in name, "points": pts, "train": train_loss(run)}
+        curves[name] = {"run": str(run), "stage1": stage1, "steps_before": before, "points": pts,
+                        "train": [(before + s, v) for s, v in train_loss(run)]}
     (args.out / "curves.json").write_text(json.dumps(curves, indent=1))
     plot(curves, args.out / "curves.png", args.title)
     bench_sim.log(f"wrote {args.out / 'curves.json'} and {args.out / 'curves.png'}")
