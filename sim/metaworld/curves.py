@@ -73,6 +73,7 @@ def plot(curves: dict, path: Path, title: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FormatStrFormatter, LogLocator, NullFormatter
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -93,12 +94,19 @@ def plot(curves: dict, path: Path, title: str) -> None:
                 x, y, ci = zip(*sr)
                 lo = [100 * (v - c_[0]) for v, c_ in zip(y, ci)]
                 hi = [100 * (c_[1] - v) for v, c_ in zip(y, ci)]
-                axes[2].errorbar(x, [100 * v for v in y], yerr=[lo, hi], fmt="o-", color=col, capsize=3, label=name)
+                # Runs evaluated at the same steps are drawn a little apart so their intervals stay readable.
+                dx = (i - (len(curves) - 1) / 2) * 0.01 * max(x)
+                axes[2].errorbar([v + dx for v in x], [100 * v for v in y], yerr=[lo, hi], fmt="o-", color=col,
+                                 capsize=3, label=f"{name} ({pts[-1].get('episodes', '?')} episodes a point)")
     axes[0].set(title="training flow loss", xlabel="optimizer step", ylabel="flow loss (velocity MSE)", yscale="log")
     axes[1].set(title="held-out flow loss (eval-layout demos)", xlabel="optimizer step",
                 ylabel="flow loss (velocity MSE)", yscale="log")
     axes[2].set(title="closed-loop success, held-out layouts (95% Wilson)", xlabel="optimizer step",
                 ylabel="success (%)", ylim=(0, 100))
+    for ax in axes[:2]:  # log axes with labelled ticks at 1, 2, 5 of each decade
+        ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+        ax.yaxis.set_minor_formatter(NullFormatter())
     for ax in axes:
         ax.grid(alpha=0.3)
         handles, _ = ax.get_legend_handles_labels()
