@@ -402,7 +402,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2")
     # 6000 at batch 32: the wall time 3000 steps took before the fast preset's DiT took 4 actions a token and its LM
     # 2 layers (~1.6x the samples/s); 3000 was where vanilla's held-out flow loss flattened on that preset
-    # (results/metaworld-learning-curves/), and twice the steps on the faster one gave the same success (RESULTS.md).
+    # (results/metaworld-learning-curves/2026-12-17-lr/), and twice the steps on the faster one gave the same success (RESULTS.md).
     ap.add_argument("--steps", type=int, default=6000, help="optimizer steps per variant (WoG: half per stage)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--eval-episodes", type=int, default=10)
