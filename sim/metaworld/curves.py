@@ -11,7 +11,7 @@ Runs need `run.save_every` checkpoints (`step-*`); each checkpoint's numbers are
 (`offline.json`, `eval-N/`), so an interrupted call continues. A run started from another (`run.init_from`: stage
 II from stage I) is drawn at total optimizer steps; a run named `*stage1*` gets no closed loop (it acts from the true
 future, which a deployed policy does not see). The closed loop shows the policy the held-out demos' camera view and
-side (`--offline-data`, recorded as the training data were). Writes <out>/curves.json and <out>/curves.png.
+image size (`--offline-data`, recorded as the training data were). Writes <out>/curves.json and <out>/curves.png.
 """
 
 from __future__ import annotations
@@ -134,7 +134,7 @@ def main() -> None:
     args = ap.parse_args()
     wog = args.wog or str(Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "debug" / "wog")
     tasks = ",".join(t for t, _ in simlib.resolve_tasks(args.tasks))
-    # The closed loop shows the policy what its data showed: the held-out demos' camera view, side and cameras.
+    # The closed loop shows the policy what its data showed: the held-out demos' camera view, image size and cameras.
     view, size = bench_sim.data_recording(args.offline_data)
     ev = argparse.Namespace(tasks=tasks, eval_episodes=args.eval_episodes, shifts="none", videos=0, view=view,
                             size=size, wrist=bench_sim.data_has(args.offline_data, bench_sim.WRIST_KEY),
