@@ -11,7 +11,8 @@ The same preset, trainer, evaluation and tables as bench_sim.py (issue 12's comp
     no `observation.state` column); `--annotated` demos per task on the videos' layouts and view *with* actions
     (the annotated subset of the `va` strategy); 4 action-free videos per task on seed 3, every 2nd of them
     for the condition-space diagnostics. The frozen DINOv2-S feature cache of each.
- 2. per seed, every variant `--steps` optimizer steps in all (WoG: half per stage):
+ 2. per seed, every variant `--steps` optimizer steps in all (WoG: `--stage1-steps` in stage I, half by default,
+    the rest in stage II):
       vanilla             flow loss from z, labelled demos only
       wog                 stage I + stage II on the labelled demos only
       wog-videos          stage I on the labelled demos; stage II on labelled + videos (the videos' action loss
@@ -105,7 +106,8 @@ def main() -> None:
                     help="visual change of the videos (and the annotated subset): none, lighting, table, camera")
     ap.add_argument("--video-weight", type=float, default=0.5, help="the videos' share of a stage-II batch")
     ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--steps", type=int, default=4000, help="optimizer steps per variant (WoG: half per stage)")
+    ap.add_argument("--steps", type=int, default=4000, help="optimizer steps per variant (WoG: stage I + stage II)")
+    ap.add_argument("--stage1-steps", type=int, default=None, help="WoG's stage I steps of --steps (default: half; bench_sim.py)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--eval-episodes", type=int, default=10)
     ap.add_argument("--shifts", default="none,lighting,table,camera")
@@ -143,7 +145,7 @@ def main() -> None:
                                     [("demos", data["labelled"], 0.5, True), ("annotated", data["annotated"], 0.5, True)])
     heldout_mix = mixture(out / "mix-heldout.toml", "held-out videos", [("videos", data["heldout"], 1.0, False)])
 
-    half = max(1, args.steps // 2)
+    stage1, stage2 = bs.stage_steps(args.steps, args.stage1_steps)
     jobs: dict[str, tuple[list[str], callable]] = {}
     steps_of: dict[str, int] = {}
     th = args.threads
@@ -152,13 +154,13 @@ def main() -> None:
         needed = {PLAN[v][0] for v in variants} - {None}
         for s1 in needed:
             jobs[f"{s1}/{seed}"] = ([], lambda sd=sd, seed=seed, s1=s1: bs.train(
-                wog, "wog-stage1", sd / s1, half, seed, sources[STAGE1_DATA[s1]], args.set, th))
-            steps_of[f"{s1}/{seed}"] = half
+                wog, "wog-stage1", sd / s1, stage1, seed, sources[STAGE1_DATA[s1]], args.set, th))
+            steps_of[f"{s1}/{seed}"] = stage1
         for v in variants:
             init, preset, src = PLAN[v]
             deps = [f"{init}/{seed}"] if init else []
             extra = args.set + ([f'run.init_from="{sd / init}"'] if init else [])
-            steps = half if init else args.steps
+            steps = stage2 if init else args.steps
             jobs[f"{v}/{seed}"] = (deps, lambda sd=sd, seed=seed, v=v, preset=preset, src=src, extra=extra,
                                    steps=steps: bs.train(wog, preset, sd / v, steps, seed, sources[src], extra, th))
             steps_of[f"{v}/{seed}"] = steps

@@ -113,3 +113,16 @@ def test_low_label_mixture_masks_the_videos_actions(tmp_path):
     m = tomllib.loads(p.read_text())
     assert m["mode"] == "weights"
     assert [(d["name"], d.get("has_actions", True)) for d in m["datasets"]] == [("demos", True), ("videos", False)]
+
+
+def test_stage_steps_split_the_variant_budget_between_the_stages():
+    assert bench_sim.stage_steps(6000, None) == (3000, 3000)
+    assert bench_sim.stage_steps(4500, 1500) == (1500, 3000)  # the main job's split
+    assert sum(bench_sim.stage_steps(3001, None)) == 3001
+    for bad in (0, 4500, 5000):
+        try:
+            bench_sim.stage_steps(4500, bad)
+        except SystemExit as e:
+            assert "--stage1-steps" in str(e)
+        else:
+            raise AssertionError(f"stage I of {bad} steps out of 4500 was accepted")
