@@ -77,7 +77,7 @@ port=$(.venvs/sim/bin/python -c 'import socket; s=socket.socket(); s.bind(("127.
 "$wog" serve --checkpoint "$out/stage2" --port "$port" 2>"$out/serve.log" &
 server=$!
 trap 'kill $server 2>/dev/null || true' EXIT
-# 20 held-out layouts a task (40 episodes, ~1.5 min): at 10 a task a 65 % average carried a [43, 82] interval, and
+# 20 held-out layouts a task (40 episodes, under a minute): at 10 a task a 65 % average carried a [43, 82] interval, and
 # reach's layouts 10-19 went worse than 0-9 (results/metaworld-stage-split/).
 .venvs/sim/bin/python sim/metaworld/eval.py --port "$port" --tasks "$tasks" --episodes "${WOG_MAIN_EVAL_EPISODES:-20}" --view "$view" --videos 1 --out "$out/eval"
 echo

@@ -120,7 +120,7 @@ def serving(wog: str, ckpt: Path, log: Path, threads: int = 0, sample_noise: flo
 def stage_steps(total: int, stage1: int | None) -> tuple[int, int]:
     """WoG's (stage I, stage II) optimizer steps within a variant's `total`: stage I `stage1` (None: half), stage II
     the rest, so WoG and w/o cotrain take as many steps as vanilla."""
-    s1 = max(1, total // 2) if stage1 is None else stage1
+    s1 = total // 2 if stage1 is None else stage1
     if not 0 < s1 < total:
         raise SystemExit(f"error: --stage1-steps {s1} must be between 0 and --steps {total}, exclusive")
     return s1, total - s1

@@ -3,6 +3,8 @@
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import bench_sim  # noqa: E402
@@ -120,9 +122,5 @@ def test_stage_steps_split_the_variant_budget_between_the_stages():
     assert bench_sim.stage_steps(4500, 1500) == (1500, 3000)  # the main job's split
     assert sum(bench_sim.stage_steps(3001, None)) == 3001
     for bad in (0, 4500, 5000):
-        try:
+        with pytest.raises(SystemExit, match="--stage1-steps"):
             bench_sim.stage_steps(4500, bad)
-        except SystemExit as e:
-            assert "--stage1-steps" in str(e)
-        else:
-            raise AssertionError(f"stage I of {bad} steps out of 4500 was accepted")
