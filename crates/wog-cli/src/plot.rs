@@ -294,6 +294,26 @@ fn y_range(panel: &Panel) -> (f64, f64) {
     }
 }
 
+/// A log axis's key points over [lo, hi]: labels at 1, 2 and 5 of each decade (decades alone past three of them),
+/// light lines at each decade's integer multiples. plotters' own log ticks label every multiple where fewer than two
+/// decades show, and their labels run into each other.
+fn log_key_points(lo: f64, hi: f64) -> (Vec<f64>, Vec<f64>) {
+    let labelled: &[u32] = if hi / lo > 1e3 { &[1] } else { &[1, 2, 5] };
+    let (mut bold, mut light) = (Vec::new(), Vec::new());
+    for e in lo.log10().floor() as i32..=hi.log10().ceil() as i32 {
+        for m in 1..10u32 {
+            let v = f64::from(m) * 10f64.powi(e);
+            if v >= lo * (1.0 - 1e-9) && v <= hi * (1.0 + 1e-9) {
+                light.push(v);
+                if labelled.contains(&m) {
+                    bold.push(v);
+                }
+            }
+        }
+    }
+    (bold, light)
+}
+
 /// Tick labels: plain decimals for moderate magnitudes, scientific notation otherwise.
 fn tick(v: f64) -> String {
     let a = v.abs();
@@ -332,7 +352,9 @@ fn draw_panel(area: &Area, x: (f64, f64), panel: &Panel) -> DrawResult {
     let mut builder = ChartBuilder::on(area);
     builder.margin(14).caption(panel.title, ("sans-serif", 20)).x_label_area_size(42).y_label_area_size(78);
     if panel.log && !panel.lines.is_empty() {
-        let mut chart = builder.build_cartesian_2d(x.0..x.1, (lo..hi).log_scale())?;
+        let (bold, light) = log_key_points(lo, hi);
+        let y = (lo..hi).log_scale().with_key_points(bold).with_light_points(light);
+        let mut chart = builder.build_cartesian_2d(x.0..x.1, y)?;
         mesh(&mut chart, panel)?;
         draw_lines(&mut chart, &panel.lines)?;
     } else {
@@ -501,6 +523,17 @@ mod tests {
         assert!(grey > 100, "the empty held-out panel says nothing ({grey} grey pixels)");
         assert_eq!(default_title(&[load(&a).unwrap()]), "vanilla — metaworld-vanilla (wog-metaworld-fast), 600 steps");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn log_axes_label_one_two_five_of_each_decade() {
+        let (bold, light) = log_key_points(0.9, 35.0); // a gradient norm's range: 1.6 decades
+        assert_eq!(bold, vec![1.0, 2.0, 5.0, 10.0, 20.0]);
+        assert_eq!(light.len(), 1 + 9 + 3); // 0.9; 1 to 9; 10, 20, 30
+        assert!(light.iter().all(|v| (0.9 * (1.0 - 1e-9)..=35.0).contains(v)));
+        let (bold, _) = log_key_points(1e-3, 10.0); // four decades: the decades alone
+        assert_eq!(bold.len(), 5);
+        assert!(bold.iter().zip([1e-3, 1e-2, 0.1, 1.0, 10.0]).all(|(a, b)| (a / b - 1.0).abs() < 1e-9), "{bold:?}");
     }
 
     #[test]
