@@ -98,7 +98,7 @@ pub fn apply(policy: &Policy, cal: &Int8Calibration) -> Result<usize> {
         l.quantize_int8(&cal.layers[name])?;
     }
     for tower in &policy.vlm.vision {
-        tower.fuse_int8()?;
+        tower.fuse_qkv()?;
     }
     Ok(layers.len())
 }

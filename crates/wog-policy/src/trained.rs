@@ -166,6 +166,9 @@ impl TrainedPolicy {
             if let Err(e) = towers.iter().filter(|(_, l)| !l.is_int8()).try_for_each(|(_, l)| l.prepack_f32()) {
                 tracing::warn!("the vision towers' linear layers stay on libtorch's linear: {e}");
                 towers.iter().filter(|(_, l)| l.is_prepacked()).for_each(|(_, l)| l.clear_int8());
+            } else if let Err(e) = policy.vlm.vision.iter().try_for_each(|t| t.fuse_qkv().map(drop)) {
+                // q, k and v as one prepacked GEMM of 3 x dim outputs; without it each runs alone, same result.
+                tracing::warn!("the vision towers' q, k and v stay three GEMMs: {e}");
             }
         }
         let count = |f: fn(&wog_nn::layers::Linear) -> bool| towers.iter().filter(|(_, l)| f(l)).count();

@@ -108,8 +108,15 @@ pub struct SelfAttention {
     pub v: Linear,
     pub o: Linear,
     pub heads: i64,
-    /// q, k and v as one int8 GEMM ([`SelfAttention::fuse_int8`]); used while the three layers are in int8.
-    qkv_int8: std::cell::RefCell<Option<wog_nn::int8::Int8Linear>>,
+    /// q, k and v as one GEMM ([`SelfAttention::fuse_qkv`]); used while the three layers are in that form.
+    qkv: std::cell::RefCell<Option<FusedQkv>>,
+}
+
+/// q, k and v's weights concatenated into one layer of the form the three are in.
+#[derive(Debug)]
+enum FusedQkv {
+    Int8(wog_nn::int8::Int8Linear),
+    Packed(wog_nn::onednn::PackedLinear),
 }
 
 impl SelfAttention {
@@ -121,21 +128,34 @@ impl SelfAttention {
             v: Linear::new(sub(vs, names[2]), dim, dim, qkv_bias),
             o: Linear::new(sub(vs, names[3]), dim, dim, true),
             heads,
-            qkv_int8: Default::default(),
+            qkv: Default::default(),
         }
     }
 
-    /// Once q, k and v are int8 ([`Linear::quantize_int8`]), computes the three as one int8 GEMM over their
-    /// concatenated weights (one input quantisation and one kernel call instead of three). Returns whether it
-    /// fused; a later return of the layers to f32 stops the fused path too.
-    pub fn fuse_int8(&self) -> wog_nn::Result<bool> {
-        let (Some(rq), Some(rk), Some(rv)) = (self.q.int8_ranges(), self.k.int8_ranges(), self.v.int8_ranges()) else {
+    /// Once q, k and v are all int8 ([`Linear::quantize_int8`]) or all on oneDNN's prepacked f32 weights
+    /// ([`Linear::prepack_f32`]), computes the three as one GEMM of that form over their concatenated weights (one
+    /// kernel call, and for int8 one input quantisation, instead of three). Returns whether it fused; a later
+    /// return of the layers to plain f32 stops the fused path too.
+    pub fn fuse_qkv(&self) -> wog_nn::Result<bool> {
+        let fused = if let (Some(rq), Some(rk), Some(rv)) =
+            (self.q.int8_ranges(), self.k.int8_ranges(), self.v.int8_ranges())
+        {
+            let part = |l: &'_ Linear, r| (l.weight.shallow_clone(), l.bias.as_ref().map(Tensor::shallow_clone), r);
+            let parts = [part(&self.q, rq), part(&self.k, rk), part(&self.v, rv)];
+            let refs: Vec<_> = parts.iter().map(|(w, b, r)| (w, b.as_ref(), r)).collect();
+            FusedQkv::Int8(wog_nn::int8::Int8Linear::fused(&refs)?)
+        } else if [&self.q, &self.k, &self.v].iter().all(|l| l.is_prepacked()) {
+            let w = Tensor::cat(&[&self.q.weight, &self.k.weight, &self.v.weight], 0);
+            let bias = |l: &Linear| match &l.bias {
+                Some(b) => b.shallow_clone(),
+                None => Tensor::zeros([l.weight.size()[0]], (l.weight.kind(), l.weight.device())),
+            };
+            let b = Tensor::cat(&[bias(&self.q), bias(&self.k), bias(&self.v)], 0);
+            FusedQkv::Packed(wog_nn::onednn::PackedLinear::new(&w, Some(&b))?)
+        } else {
             return Ok(false);
         };
-        let part = |l: &'_ Linear, r| (l.weight.shallow_clone(), l.bias.as_ref().map(Tensor::shallow_clone), r);
-        let parts = [part(&self.q, rq), part(&self.k, rk), part(&self.v, rv)];
-        let refs: Vec<_> = parts.iter().map(|(w, b, r)| (w, b.as_ref(), r)).collect();
-        *self.qkv_int8.borrow_mut() = Some(wog_nn::int8::Int8Linear::fused(&refs)?);
+        *self.qkv.borrow_mut() = Some(fused);
         Ok(true)
     }
 
@@ -148,8 +168,12 @@ impl SelfAttention {
         let (b, n, d) = x.size3().expect("[b, n, d]");
         let hd = d / self.heads;
         let split = |t: Tensor| t.view([b, n, self.heads, hd]).transpose(1, 2);
-        let fused = match &*self.qkv_int8.borrow() {
-            Some(f) if x.kind() == wog_nn::Kind::Float && self.q.is_int8() => Some(f.forward(x)),
+        let f32_cpu = x.kind() == wog_nn::Kind::Float && x.device() == wog_nn::Device::Cpu;
+        let fused = match &*self.qkv.borrow() {
+            Some(FusedQkv::Int8(f)) if f32_cpu && self.q.is_int8() => Some(f.forward(x)),
+            Some(FusedQkv::Packed(f)) if f32_cpu && self.q.is_prepacked() => {
+                Some(f.forward(x).unwrap_or_else(|e| panic!("{e}")))
+            }
             _ => None,
         };
         let (q, k, v) = match fused {
@@ -175,5 +199,62 @@ impl LayerScale {
     /// [.., dim] -> [.., dim]
     pub fn forward(&self, x: &Tensor) -> Tensor {
         x * self.scale.to_kind(x.kind())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wog_nn::{Device, VarStore};
+
+    /// q, k and v fused into one GEMM answer what the three separate layers answer: as prepacked f32 (to f32
+    /// rounding) and as int8 (to the int8 error of the separate int8 layers, which read the same ranges).
+    #[test]
+    fn fused_qkv_equals_the_three_layers_in_each_form() {
+        wog_nn::manual_seed(5);
+        let vs = VarStore::new(Device::Cpu);
+        let names = ["q", "k", "v", "o"];
+        let attn = SelfAttention::new(&vs.root(), names, 48, 4, true);
+        wog_nn::no_grad(|| {
+            for l in [&attn.q, &attn.k, &attn.v] {
+                let mut b = l.bias.as_ref().unwrap().shallow_clone();
+                b.copy_(&(Tensor::randn([48], (Kind::Float, Device::Cpu)) * 0.1));
+            }
+        });
+        let x = Tensor::randn([2, 7, 48], (Kind::Float, Device::Cpu));
+        let plain = attn.forward(&x);
+        assert!(!attn.fuse_qkv().unwrap(), "plain f32 layers have nothing to fuse");
+
+        for l in [&attn.q, &attn.k, &attn.v, &attn.o] {
+            l.prepack_f32().unwrap();
+        }
+        let separate = attn.forward(&x);
+        assert!(attn.fuse_qkv().unwrap(), "three prepacked layers fuse");
+        let fused = attn.forward(&x);
+        let d = f64::try_from((&fused - &plain).abs().max()).unwrap();
+        assert!(d <= 1e-5, "prepacked fused q/k/v differ from plain f32 by {d}");
+        assert!(f64::try_from((&fused - &separate).abs().max()).unwrap() <= 1e-5);
+
+        for l in [&attn.q, &attn.k, &attn.v, &attn.o] {
+            l.observe_int8();
+        }
+        attn.forward(&x);
+        let ranges = [&attn.q, &attn.k, &attn.v, &attn.o].map(|l| l.observed_int8().unwrap());
+        for (l, r) in [&attn.q, &attn.k, &attn.v, &attn.o].iter().zip(&ranges) {
+            l.quantize_int8(r).unwrap();
+        }
+        let separate = attn.forward(&x);
+        assert!(attn.fuse_qkv().unwrap(), "three int8 layers fuse");
+        let fused = attn.forward(&x);
+        let [e_sep, e_fused] = [&separate, &fused].map(|y| f64::try_from((y - &plain).abs().max()).unwrap());
+        assert!(e_fused > 0.0 && e_fused < 0.1, "int8 fused q/k/v: {e_fused} from f32");
+        assert!(e_fused <= 2.0 * e_sep + 1e-3, "fused int8 {e_fused} against separate {e_sep}");
+
+        // Back to plain f32: the fused layer is left unused.
+        for l in [&attn.q, &attn.k, &attn.v, &attn.o] {
+            l.clear_int8();
+        }
+        let back = attn.forward(&x);
+        assert!(f64::try_from((&back - &plain).abs().max()).unwrap() <= 1e-6);
     }
 }

@@ -431,10 +431,10 @@ impl VisionEncoder for Dinov2Model {
         }
         out
     }
-    fn fuse_int8(&self) -> wog_nn::Result<usize> {
+    fn fuse_qkv(&self) -> wog_nn::Result<usize> {
         let mut n = 0;
         for l in &self.layers {
-            n += l.attn.fuse_int8()? as usize;
+            n += l.attn.fuse_qkv()? as usize;
         }
         Ok(n)
     }

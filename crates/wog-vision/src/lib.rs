@@ -66,9 +66,9 @@ pub trait VisionEncoder: Send {
         Vec::new()
     }
 
-    /// After [`VisionEncoder::linears`] were switched to int8: fuses what reads the same input into one int8
-    /// GEMM (a ViT's q, k, v); returns how many fused layers it made (0: nothing to fuse).
-    fn fuse_int8(&self) -> wog_nn::Result<usize> {
+    /// After [`VisionEncoder::linears`] were switched to int8 or to prepacked f32: fuses what reads the same input
+    /// into one GEMM of that form (a ViT's q, k, v); returns how many fused layers it made (0: nothing to fuse).
+    fn fuse_qkv(&self) -> wog_nn::Result<usize> {
         Ok(0)
     }
 
@@ -99,7 +99,7 @@ impl<M: VisionEncoder> VisionEncoder for Pretrained<M> {
     fn linears(&self) -> Vec<(String, &wog_nn::layers::Linear)> {
         self.model.linears()
     }
-    fn fuse_int8(&self) -> wog_nn::Result<usize> {
-        self.model.fuse_int8()
+    fn fuse_qkv(&self) -> wog_nn::Result<usize> {
+        self.model.fuse_qkv()
     }
 }
