@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -121,8 +122,13 @@ def main() -> None:
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--diag-batches", type=int, default=10)
+    ap.add_argument("--records", type=Path, default=None,
+                    help="a results folder (results/<name>): its finished runs are restored into --out first and "
+                         "every finished run's records, tables, chart and page are copied back at the end")
     args = ap.parse_args()
     wog, out, tasks, conditions, seeds, variants = bs.parse_common(args, VARIANTS)
+    if args.records:
+        bs.restore_records(args.records, out)
 
     data = {"labelled": out / "data" / "labelled", "videos": out / "data" / "videos",
             "annotated": out / "data" / "annotated", "heldout": out / "data" / "videos-heldout"}
@@ -194,7 +200,7 @@ def main() -> None:
     for seed in seeds:
         for name in sorted({PLAN[v][0] for v in variants} - {None}) + [v for v in variants if v != "vanilla"]:
             ck = out / f"seed{seed}" / name
-            if (ck / "checkpoints" / "latest").exists():
+            if (ck / "checkpoints" / "latest").exists() or (ck / "diag-videos.json").exists():
                 # Videos only: no source gives the action width of their masked zero actions, the head's is 4.
                 rows.setdefault(name, []).append(bs.offline(wog, ck, heldout_mix, ck / "diag-videos.json",
                                                             args.diag_batches, ("data.sample.action_dim=4",)))
@@ -217,6 +223,14 @@ def main() -> None:
                                                         for v in variants}, "expert": out / "expert"})
     print(md)
     bs.log(f"table {out / 'results.md'}, chart {out / 'results.png'}, raw {out / 'summary.json'}, page {page}")
+    if args.records:
+        bs.save_records(out, args.records)
+        for name in ("summary.json", "results.md", "results.png", "report.html", *(p.name for p in out.glob("mix-*.toml"))):
+            shutil.copyfile(out / name, args.records / name)
+        for name, d in data.items():  # which layouts every dataset's episodes came from
+            if (d / "expert_success.json").exists():
+                shutil.copyfile(d / "expert_success.json", args.records / f"expert_success-{d.name}.json")
+        bs.log(f"records in {args.records}")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import argparse
 import contextlib
 import json
 import os
+import shutil
 import socket
 import statistics
 import subprocess
@@ -70,6 +71,43 @@ def run(cmd: list[str], logfile: Path | None = None, env: dict | None = None) ->
     return time.monotonic() - t0
 
 
+# What a finished run leaves in the repository (results/<name>/seedN/<run>/): the records the tables are made of,
+# without checkpoints or videos, as (path in the run, name in the records).
+RECORDS = (("bench_train.json", "bench_train.json"), ("config.resolved.toml", "config.toml"),
+           ("eval/results.json", "results.json"), ("diag-videos.json", "diag-videos.json"))
+
+
+def save_records(out: Path, records: Path) -> None:
+    """Copies every finished run's records (and the experts' results) from the run tree `out` to `records`."""
+    for run_dir in sorted(out.glob("seed*/*")):
+        if (run_dir / "bench_train.json").exists():
+            for src, name in RECORDS:
+                if (run_dir / src).exists():
+                    (records / run_dir.relative_to(out)).mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(run_dir / src, records / run_dir.relative_to(out) / name)
+    if (out / "expert" / "results.json").exists():
+        (records / "expert").mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out / "expert" / "results.json", records / "expert" / "results.json")
+
+
+def restore_records(records: Path, out: Path) -> None:
+    """The inverse of `save_records` where `out` lacks them: seeds committed by an earlier session are kept, not
+    trained again, and the tables cover them beside the new ones."""
+    if not records.exists():
+        return
+    pairs = [(records / "expert" / "results.json", out / "expert" / "results.json")]
+    for rec in sorted(records.glob("seed*/*")):
+        pairs += [(rec / name, out / rec.relative_to(records) / src) for src, name in RECORDS]
+    restored = 0
+    for src, dst in pairs:
+        if src.exists() and not dst.exists():
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, dst)
+            restored += 1
+    if restored:
+        log(f"restored {restored} records from {records}")
+
+
 def free_port() -> int:
     s = socket.socket()
     s.bind(("127.0.0.1", 0))
@@ -82,7 +120,9 @@ def train(wog: str, preset: str, out: Path, steps: int, seed: int, data: Path, e
           threads: int = 0) -> float:
     """One `wog train` on `data` (a LeRobot dataset, or a mixture `.toml`); returns its wall time in seconds (0 when
     the checkpoint already exists)."""
-    if (out / "checkpoints" / "latest").exists():
+    # bench_train.json is written once a training has finished: a run restored from its records (no checkpoint)
+    # counts as trained too, and whatever needed its checkpoint has its own record beside it.
+    if (out / "checkpoints" / "latest").exists() or (out / "bench_train.json").exists():
         log(f"  {out} exists, kept")
         return json.loads((out / "bench_train.json").read_text())["seconds"] if (out / "bench_train.json").exists() else 0.0
     sets = [f"run.steps={steps}", f"run.seed={seed}", f'run.out_dir="{out}"', data_source(data), *extra]
