@@ -43,13 +43,17 @@ char* wog_nn_onednn_linear_pack(void* weight, void** out) {
   });
 }
 
-// x [.., in] f32, packed (from wog_nn_onednn_linear_pack), bias [out] or NULL -> *out = x Wᵀ + b [.., out].
-char* wog_nn_onednn_linear(void* x, void* packed, void* bias, void** out) {
+// x [.., in] f32, packed (from wog_nn_onednn_linear_pack), bias [out] or NULL -> *out = post(x Wᵀ + b) [.., out].
+// post: oneDNN's point-wise post-op, applied inside the GEMM's output loop ("none", or "gelu" with algorithm
+// "none" (erf) or "tanh"); algorithm NULL passes None.
+char* wog_nn_onednn_linear(void* x, void* packed, void* bias, const char* post, const char* algorithm,
+                           void** out) {
   return guarded([&] {
     c10::IValue b = bias ? c10::IValue(*static_cast<at::Tensor*>(bias)) : c10::IValue();
+    c10::IValue algo = algorithm ? c10::IValue(std::string(algorithm)) : c10::IValue();
     torch::jit::Stack s{*static_cast<at::Tensor*>(x), *static_cast<at::Tensor*>(packed), b,
-                        c10::IValue(std::string("none")), c10::IValue(c10::List<std::optional<at::Scalar>>()),
-                        c10::IValue()};
+                        c10::IValue(std::string(post)), c10::IValue(c10::List<std::optional<at::Scalar>>()),
+                        algo};
     static const c10::OperatorHandle linear = op("mkldnn::_linear_pointwise");
     linear.callBoxed(&s);
     *out = new at::Tensor(s.at(0).toTensor());

@@ -75,6 +75,22 @@ impl Linear {
         self.forward_float(x)
     }
 
+    /// act(self.forward(x)); a prepacked layer with an f32 input on the CPU applies a GELU inside its GEMM.
+    pub fn forward_then(&self, x: &Tensor, act: Activation) -> Tensor {
+        use crate::onednn::PostOp;
+        let post = match act {
+            Activation::Gelu => Some(PostOp::Gelu),
+            Activation::GeluTanh => Some(PostOp::GeluTanh),
+            _ => None,
+        };
+        if let (Inference::Packed(p), Some(post)) = (&*self.infer.borrow(), post) {
+            if x.kind() == Kind::Float && x.device() == crate::Device::Cpu {
+                return p.forward_then(x, post).unwrap_or_else(|e| panic!("{e}"));
+            }
+        }
+        act.forward(&self.forward(x))
+    }
+
     fn forward_float(&self, x: &Tensor) -> Tensor {
         if x.kind() == self.weight.kind() {
             x.linear(&self.weight, self.bias.as_ref())
@@ -269,7 +285,7 @@ impl Mlp {
 
     /// [.., dim] -> [.., out]
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        self.fc2.forward(&self.act.forward(&self.fc1.forward(x)))
+        self.fc2.forward(&self.fc1.forward_then(x, self.act))
     }
 }
 

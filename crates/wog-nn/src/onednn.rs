@@ -16,8 +16,32 @@ extern "C" {
         x: *mut c_void,
         packed: *mut c_void,
         bias: *mut c_void,
+        post: *const c_char,
+        algorithm: *const c_char,
         out: *mut *mut c_void,
     ) -> *mut c_char;
+}
+
+/// A point-wise function oneDNN applies to a GEMM's output as it writes it, instead of a second pass over the
+/// tensor (the DINOv2-S MLP's hidden activations are 82 × 1536 a layer).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PostOp {
+    None,
+    /// Exact (erf) GELU, what `Tensor::gelu("none")` computes.
+    Gelu,
+    /// tanh-approximated GELU, `Tensor::gelu("tanh")`.
+    GeluTanh,
+}
+
+impl PostOp {
+    /// The op's attribute and algorithm as `mkldnn::_linear_pointwise` names them.
+    fn names(self) -> (&'static CStr, Option<&'static CStr>) {
+        match self {
+            PostOp::None => (c"none", None),
+            PostOp::Gelu => (c"gelu", Some(c"none")),
+            PostOp::GeluTanh => (c"gelu", Some(c"tanh")),
+        }
+    }
 }
 
 /// The shim's result: NULL and a new tensor, or an error string (freed here).
@@ -62,12 +86,25 @@ impl PackedLinear {
 
     /// x [.., in] f32 (CPU) -> [.., out].
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_then(x, PostOp::None)
+    }
+
+    /// x [.., in] f32 (CPU) -> post(x Wᵀ + b) [.., out], the post-op fused into the GEMM.
+    pub fn forward_then(&self, x: &Tensor, post: PostOp) -> Result<Tensor> {
         let x = x.contiguous();
         let bias = self.bias.as_ref().map_or(std::ptr::null_mut(), |b| b.as_ptr() as *mut c_void);
+        let (attr, algorithm) = post.names();
         let mut out = std::ptr::null_mut();
-        // SAFETY: x, the packed weight and the bias are live tensors for the call.
+        // SAFETY: x, the packed weight and the bias are live tensors for the call; the names are static C strings.
         let err = unsafe {
-            wog_nn_onednn_linear(x.as_ptr() as *mut c_void, self.packed.as_ptr() as *mut c_void, bias, &mut out)
+            wog_nn_onednn_linear(
+                x.as_ptr() as *mut c_void,
+                self.packed.as_ptr() as *mut c_void,
+                bias,
+                attr.as_ptr(),
+                algorithm.map_or(std::ptr::null(), |a| a.as_ptr()),
+                &mut out,
+            )
         };
         take("linear", err, out)
     }
@@ -95,6 +132,25 @@ mod tests {
         }
         let e = p_err();
         assert!(e.contains("oneDNN linear"), "{e}");
+    }
+
+    #[test]
+    fn a_fused_gelu_equals_the_gelu_of_the_output() {
+        crate::manual_seed(4);
+        let (w, b) =
+            (Tensor::randn([64, 40], (Kind::Float, Device::Cpu)), Tensor::randn([64], (Kind::Float, Device::Cpu)));
+        let p = PackedLinear::new(&w, Some(&b)).unwrap();
+        let x = Tensor::randn([2, 82, 40], (Kind::Float, Device::Cpu));
+        for (post, approx) in [(PostOp::Gelu, "none"), (PostOp::GeluTanh, "tanh")] {
+            let (ours, want) = (p.forward_then(&x, post).unwrap(), p.forward(&x).unwrap().gelu(approx));
+            let d = f64::try_from((&ours - &want).abs().max()).unwrap();
+            assert!(d < 1e-5, "{post:?}: differs by {d}");
+            // and it is not the identity: the GELU was applied
+            let id = f64::try_from((&ours - p.forward(&x).unwrap()).abs().max()).unwrap();
+            assert!(id > 1e-2, "{post:?}: no post-op applied");
+        }
+        let e = p.forward_then(&Tensor::randn([2, 5], (Kind::Float, Device::Cpu)), PostOp::Gelu).unwrap_err();
+        assert!(e.to_string().contains("oneDNN linear"), "{e}");
     }
 
     /// A shape mismatch comes back as an error, not a C++ abort.

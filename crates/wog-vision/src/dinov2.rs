@@ -204,7 +204,7 @@ enum Ffn {
 impl Ffn {
     fn forward(&self, x: &Tensor) -> Tensor {
         match self {
-            Ffn::Mlp { fc1, fc2, act } => fc2.forward(&act.forward(&fc1.forward(x))),
+            Ffn::Mlp { fc1, fc2, act } => fc2.forward(&fc1.forward_then(x, *act)),
             Ffn::SwiGlu { w_in, w_out } => {
                 let h = w_in.forward(x);
                 let half = h.size()[h.dim() - 1] / 2;
