@@ -70,8 +70,16 @@ pub fn run(a: ServeArgs) -> Result<()> {
     }
     tracing::info!("libtorch intra-op threads: {}", wog_nn::get_num_threads());
     let weights = if a.raw_weights { wog_policy::Weights::Raw } else { wog_policy::Weights::Ema };
-    let mut backend = TrainedPolicy::load_with(&a.checkpoint, &a.device, &a.dtype, weights)
-        .with_context(|| format!("{}: cannot load the checkpoint", a.checkpoint.display()))?;
+    // Loaded on a thread of its own that ends before serving: the libtorch work of loading (prepacking, warm-up)
+    // gives the calling thread an OpenMP team, which libgomp keeps while that thread lives. With the main thread's
+    // team beside the inference thread's, libgomp manages more threads than there are cores and throttles every
+    // worker's spin between parallel regions to ~100 turns, so the workers sleep and wake around each of a chunk's
+    // hundreds of ops: a 2-thread chunk took 75-96 ms served against 24 ms in `wog bench` on a 2-core Zen 5.
+    let mut backend = std::thread::scope(|s| {
+        s.spawn(|| TrainedPolicy::load_with(&a.checkpoint, &a.device, &a.dtype, weights)).join()
+    })
+    .map_err(|_| anyhow::anyhow!("{}: loading the checkpoint panicked", a.checkpoint.display()))?
+    .with_context(|| format!("{}: cannot load the checkpoint", a.checkpoint.display()))?;
     if let Some(scale) = a.sample_noise {
         backend = backend.with_sample_noise(scale);
         tracing::info!("initial noise scaled by {scale}");
