@@ -151,18 +151,19 @@ impl TrainedPolicy {
     }
 
     /// Wraps a policy already in memory (`norm`: how to un-normalise its chunks; `None` leaves them normalised).
-    /// Its head's weights are copied for the native sampler ([`Policy::compile_native_head`]) and, on the CPU at
-    /// two or more libtorch threads, its vision towers' f32 linear layers are prepacked for oneDNN
+    /// Its head's weights are copied for the native sampler ([`Policy::compile_native_head`]) and, on the CPU, its
+    /// vision towers' f32 linear layers are prepacked for oneDNN
     /// ([`wog_nn::layers::Linear::prepack_f32`]): change the weights before wrapping, not after.
     pub fn from_policy(mut policy: Policy, norm: Option<ActionNorm>) -> Self {
         if let Err(e) = policy.compile_native_head() {
             tracing::warn!("the DiT head integrates through libtorch: its native copy failed ({e})");
         }
         let towers = crate::int8::quantisable_linears(&policy);
-        if policy.device() == wog_nn::Device::Cpu && wog_nn::get_num_threads() >= 2 {
+        if policy.device() == wog_nn::Device::Cpu {
             // The vision towers' f32 linears (those not in int8) on oneDNN's prepacked weights: on two threads the
-            // DINOv2-S tower took 38 ms against 44 (Zen 3, medians of four alternating runs); on one it gained
-            // nothing (62 against 60), so a one-thread process keeps libtorch's linear (BENCHMARKS.md).
+            // DINOv2-S tower took 38 ms against 44 (Zen 3, medians of four alternating runs); on one thread it was
+            // level there (62 against 60) and 29.7 against 60-90 ms on a Zen 5 (three alternating pairs), whose
+            // one-thread libtorch linear runs at a third of its matmul peak (BENCHMARKS.md).
             if let Err(e) = towers.iter().filter(|(_, l)| !l.is_int8()).try_for_each(|(_, l)| l.prepack_f32()) {
                 tracing::warn!("the vision towers' linear layers stay on libtorch's linear: {e}");
                 towers.iter().filter(|(_, l)| l.is_prepacked()).for_each(|(_, l)| l.clear_int8());
@@ -175,7 +176,7 @@ impl TrainedPolicy {
         let (int8, packed) = (count(|l| l.is_int8()), count(|l| l.is_prepacked()));
         tracing::info!(
             "acting path: DiT head {}; vision towers' linear layers: {int8} int8, {packed} f32 on oneDNN's prepacked \
-             weights (at two or more threads), {} f32 through libtorch",
+             weights, {} f32 through libtorch",
             if policy.has_native_head() { "native (f32 on the CPU)" } else { "through libtorch" },
             towers.len() - int8 - packed
         );
