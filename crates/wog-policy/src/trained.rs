@@ -162,8 +162,8 @@ impl TrainedPolicy {
         if policy.device() == wog_nn::Device::Cpu {
             // The vision towers' f32 linears (those not in int8) on oneDNN's prepacked weights: on two threads the
             // DINOv2-S tower took 38 ms against 44 (Zen 3, medians of four alternating runs); on one thread it was
-            // level there (62 against 60) and 29.7 against 60-90 ms on a Zen 5 (three alternating pairs), whose
-            // one-thread libtorch linear runs at a third of its matmul peak (BENCHMARKS.md).
+            // level there (62 against 60), and 29.7 against 60-90 ms on a Zen 5 (three alternating pairs;
+            // BENCHMARKS.md), so every thread count prepacks.
             if let Err(e) = towers.iter().filter(|(_, l)| !l.is_int8()).try_for_each(|(_, l)| l.prepack_f32()) {
                 tracing::warn!("the vision towers' linear layers stay on libtorch's linear: {e}");
                 towers.iter().filter(|(_, l)| l.is_prepacked()).for_each(|(_, l)| l.clear_int8());

@@ -21,7 +21,7 @@ fn acting_through_the_native_head_and_prepacked_towers_equals_plain_libtorch() {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/models/tiny.toml");
     let cfg = PolicyConfig::from_file(&path).unwrap();
     let s = cfg.vlm.image_size as usize;
-    // Towers are prepacked on the CPU at any thread count; two threads as a server on two cores runs them.
+    // Towers are prepacked on the CPU at any thread count; two threads take oneDNN's parallel path.
     wog_nn::set_num_threads(2);
     let trained = TrainedPolicy::from_policy(policy(&cfg), None);
     assert!(trained.model().has_native_head(), "a wrapped policy acts through the native head");
