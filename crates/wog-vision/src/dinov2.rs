@@ -9,7 +9,7 @@ use crate::{input_err, Result, VisionEncoder, VisionError};
 use serde::{Deserialize, Serialize};
 use std::path::Path as FsPath;
 use wog_nn::conv::Conv2d;
-use wog_nn::layers::{Activation, LayerNorm, Linear};
+use wog_nn::layers::{Activation, LayerNorm, Linear, Mlp};
 use wog_nn::{Device, Init, Path, Tensor};
 
 /// Mirrors HF `Dinov2Config` / `Dinov2WithRegistersConfig` (config.json); defaults are HF's.
@@ -189,22 +189,16 @@ impl Dinov2Config {
 
 #[derive(Debug)]
 enum Ffn {
-    Mlp {
-        fc1: Linear,
-        fc2: Linear,
-        act: Activation,
-    },
+    /// `mlp.fc1` [h, d], the activation, `mlp.fc2` [d, h].
+    Mlp(Mlp),
     /// `weights_in` [2h, d] (first half gated through SiLU, second half linear), `weights_out` [d, h].
-    SwiGlu {
-        w_in: Linear,
-        w_out: Linear,
-    },
+    SwiGlu { w_in: Linear, w_out: Linear },
 }
 
 impl Ffn {
     fn forward(&self, x: &Tensor) -> Tensor {
         match self {
-            Ffn::Mlp { fc1, fc2, act } => fc2.forward(&fc1.forward_then(x, *act)),
+            Ffn::Mlp(mlp) => mlp.forward(x),
             Ffn::SwiGlu { w_in, w_out } => {
                 let h = w_in.forward(x);
                 let half = h.size()[h.dim() - 1] / 2;
@@ -237,11 +231,7 @@ impl Layer {
             }
         } else {
             let h = cfg.ffn_hidden();
-            Ffn::Mlp {
-                fc1: Linear::new(sub(vs, "mlp.fc1"), d, h, true),
-                fc2: Linear::new(sub(vs, "mlp.fc2"), h, d, true),
-                act: cfg.hidden_act,
-            }
+            Ffn::Mlp(Mlp::named(sub(vs, "mlp"), "fc1", "fc2", d, h, d, cfg.hidden_act))
         };
         Self {
             norm1: LayerNorm::new(vs / "norm1", d, eps),
@@ -423,7 +413,7 @@ impl VisionEncoder for Dinov2Model {
                 out.push((format!("layer.{i}.attention.{n}"), lin));
             }
             let (n1, n2, l1, l2) = match &l.ffn {
-                Ffn::Mlp { fc1, fc2, .. } => ("mlp.fc1", "mlp.fc2", fc1, fc2),
+                Ffn::Mlp(mlp) => ("mlp.fc1", "mlp.fc2", &mlp.fc1, &mlp.fc2),
                 Ffn::SwiGlu { w_in, w_out } => ("mlp.weights_in", "mlp.weights_out", w_in, w_out),
             };
             out.push((format!("layer.{i}.{n1}"), l1));
