@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -224,13 +223,7 @@ def main() -> None:
     print(md)
     bs.log(f"table {out / 'results.md'}, chart {out / 'results.png'}, raw {out / 'summary.json'}, page {page}")
     if args.records:
-        bs.save_records(out, args.records)
-        for name in ("summary.json", "results.md", "results.png", "report.html", *(p.name for p in out.glob("mix-*.toml"))):
-            shutil.copyfile(out / name, args.records / name)
-        for name, d in data.items():  # which layouts every dataset's episodes came from
-            if (d / "expert_success.json").exists():
-                shutil.copyfile(d / "expert_success.json", args.records / f"expert_success-{d.name}.json")
-        bs.log(f"records in {args.records}")
+        bs.finish_records(out, args.records, list(data.values()), tuple(p.name for p in out.glob("mix-*.toml")))
 
 
 if __name__ == "__main__":

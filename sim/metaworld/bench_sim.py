@@ -77,9 +77,11 @@ RECORDS = (("bench_train.json", "bench_train.json"), ("config.resolved.toml", "c
            ("eval/results.json", "results.json"), ("diag-videos.json", "diag-videos.json"))
 
 
-def save_records(out: Path, records: Path) -> None:
-    """Copies every finished run's records (and the experts' results) from the run tree `out` to `records`."""
-    for run_dir in sorted(out.glob("seed*/*")):
+def save_records(out: Path, records: Path, seeds: list[int] | None = None) -> None:
+    """Copies every finished run's records (and the experts' results) from the run tree `out` to `records`; with
+    `seeds`, only those seeds' runs (a seed whose evaluations have all finished)."""
+    dirs = [d for s in seeds for d in sorted(out.glob(f"seed{s}/*"))] if seeds is not None else sorted(out.glob("seed*/*"))
+    for run_dir in dirs:
         if (run_dir / "bench_train.json").exists():
             for src, name in RECORDS:
                 if (run_dir / src).exists():
@@ -88,6 +90,19 @@ def save_records(out: Path, records: Path) -> None:
     if (out / "expert" / "results.json").exists():
         (records / "expert").mkdir(parents=True, exist_ok=True)
         shutil.copyfile(out / "expert" / "results.json", records / "expert" / "results.json")
+
+
+def finish_records(out: Path, records: Path, data: list[Path], extra: tuple[str, ...] = ()) -> None:
+    """At the end of a comparison: every run's records, the tables, chart, page and raw summary (and `extra` files
+    of `out`), and each dataset's expert_success.json (which layouts its episodes came from) into `records`."""
+    save_records(out, records)
+    for name in ("summary.json", "results.md", "results.png", "report.html", *extra):
+        if (out / name).exists():
+            shutil.copyfile(out / name, records / name)
+    for d in data:
+        if (d / "expert_success.json").exists():
+            shutil.copyfile(d / "expert_success.json", records / f"expert_success-{d.name}.json")
+    log(f"records in {records}")
 
 
 def restore_records(records: Path, out: Path) -> None:
@@ -139,7 +154,8 @@ def train(wog: str, preset: str, out: Path, steps: int, seed: int, data: Path, e
 
 
 @contextlib.contextmanager
-def serving(wog: str, ckpt: Path, log: Path, threads: int = 0, sample_noise: float | None = None):
+def serving(wog: str, ckpt: Path, log: Path, threads: int = 0, sample_noise: float | None = None,
+            dtype: str | None = None):
     """`wog serve` on `ckpt` at a free local port for the duration of the block; yields the port. The server's output
     goes to `log`. --resize: a policy whose tower takes another size than the data's (model_patch.vlm.image_size) was
     trained on frames resized to it; the server resizes the rendered frames the same way (a no-op at equal sizes)."""
@@ -147,6 +163,8 @@ def serving(wog: str, ckpt: Path, log: Path, threads: int = 0, sample_noise: flo
     args = ["--resize"] + (["--threads", str(threads)] if threads else [])
     if sample_noise is not None:
         args += ["--sample-noise", str(sample_noise)]
+    if dtype:
+        args += ["--dtype", dtype]
     with open(log, "w") as slog:
         server = subprocess.Popen([wog, "serve", "--checkpoint", str(ckpt), "--port", str(port), *args], cwd=ROOT,
                                   stdout=slog, stderr=subprocess.STDOUT)
@@ -172,6 +190,8 @@ def evaluate(wog: str, ckpt: Path | None, out: Path, args) -> dict:
         return json.loads((out / "results.json").read_text())
     cmd = [SIM_PY, "sim/metaworld/eval.py", "--tasks", args.tasks, "--episodes", str(args.eval_episodes),
            "--shifts", args.shifts, "--videos", str(args.videos), "--out", str(out)]
+    if getattr(args, "shift_episodes", None):
+        cmd += ["--shift-episodes", str(args.shift_episodes)]
     if getattr(args, "view", None):
         cmd += ["--view", args.view]
     if getattr(args, "size", None):
@@ -186,7 +206,7 @@ def evaluate(wog: str, ckpt: Path | None, out: Path, args) -> dict:
     else:
         out.parent.mkdir(parents=True, exist_ok=True)
         with serving(wog, ckpt, out.parent / f"{out.name}.serve.log", getattr(args, "threads", 0),
-                     getattr(args, "sample_noise", None)) as port:
+                     getattr(args, "sample_noise", None), getattr(args, "dtype", None)) as port:
             run(cmd + ["--port", str(port)], out.parent / f"{out.name}.eval.log", env=env)
     return json.loads((out / "results.json").read_text())
 
@@ -318,7 +338,9 @@ def spread(xs: list[float]) -> tuple[float, float]:
 def tables(summary: dict, tasks: list[str], conditions: list[str], variants=VARIANTS, pairs=PAIRS) -> str:
     seeds = summary["seeds"]
     lines = [f"Success rate in % on held-out MT1 seed-1 layouts, mean ± standard deviation over training seeds "
-             f"{', '.join(map(str, seeds))}; {summary['eval_episodes']} episodes per task, seed and condition; "
+             f"{', '.join(map(str, seeds))}; {summary['eval_episodes']} episodes per task, seed and condition"
+             + (f" ({summary['shift_episodes']} under each shift: the first layouts)"
+                if summary.get("shift_episodes", summary["eval_episodes"]) != summary["eval_episodes"] else "") + "; "
              f"16-step chunks, 8 executed. Expert: the scripted policies on the same layouts (the ceiling).", ""]
     short = [t.removesuffix("-v3") for t in tasks]
     for cond in conditions:
@@ -445,6 +467,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/bench-sim"))
     ap.add_argument("--data", type=Path, default=None, help="LeRobot dataset (default <out>/data, generated)")
     ap.add_argument("--demos", type=int, default=50, help="demos per task when generating the data")
+    ap.add_argument("--hold", type=int, default=30, help="expert steps recorded after each success when generating "
+                    "the data (gen_demos.py --hold; 30: the recipe's, RESULTS.md third session)")
     ap.add_argument("--view", default=None, help="camera view when generating the data (gen_demos.py --view); "
                     "evaluation always uses the data's own")
     ap.add_argument("--tasks", default=DEFAULT_TASKS)
@@ -458,6 +482,9 @@ def main() -> None:
                     "closed-loop curve flattens at stage I 1500 + stage II 3000 (results/metaworld-learning-curves/)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--eval-episodes", type=int, default=10)
+    ap.add_argument("--shift-episodes", type=int, default=None,
+                    help="episodes per task and seed under each visual shift (default: --eval-episodes), on the first "
+                    "layouts of the unshifted ones")
     ap.add_argument("--shifts", default="none,lighting,table,camera")
     ap.add_argument("--videos", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], help="extra --set for every training run")
@@ -471,6 +498,11 @@ def main() -> None:
     ap.add_argument("--sample-noise", type=float, default=None,
                     help="scale of the flow's initial noise when serving (default: the checkpoint's, 1; 0 = deterministic)")
     ap.add_argument("--threads", type=int, default=1, help="libtorch threads per training run and per server")
+    ap.add_argument("--dtype", default="f32", help="`wog serve --dtype` of every evaluation (default f32, the dtype "
+                    "the policy trained in; `auto` lets the server choose for this CPU)")
+    ap.add_argument("--records", type=Path, default=None,
+                    help="a folder in the repository (results/<name>): runs recorded there are restored instead of "
+                    "trained again, and each finished seed's records, the tables, chart and page are saved back")
     ap.add_argument("--execute", type=int, default=None,
                     help="actions executed per chunk before re-planning (default: eval.py's, 8 of the 16)")
     ap.add_argument("--wrist", action="store_true",
@@ -478,13 +510,17 @@ def main() -> None:
                     "vlm.cameras = 2")
     args = ap.parse_args()
     wog, out, tasks, conditions, seeds, variants = parse_common(args, VARIANTS)
+    if args.records:
+        args.records = args.records if args.records.is_absolute() else ROOT / args.records
+        restore_records(args.records, out)
     data = args.data or out / "data"
     data = data if data.is_absolute() else ROOT / data
 
     if not (data / "meta" / "info.json").exists():
         log(f"demonstrations: {len(tasks)} tasks x {args.demos} -> {data}")
         run([SIM_PY, "sim/metaworld/gen_demos.py", "--tasks", ",".join(tasks), "--episodes", str(args.demos),
-             "--out", str(data), "--no-progress", *(["--view", args.view] if args.view else [])], env={"MUJOCO_GL": "egl"})
+             "--hold", str(args.hold), "--out", str(data), "--no-progress", *(["--view", args.view] if args.view else [])],
+            env={"MUJOCO_GL": "egl"})
     recorded, args.size = data_recording(data)
     if args.view and args.view != recorded:
         raise SystemExit(f"error: --view {args.view}: {data} was recorded with the {recorded} view")
@@ -521,32 +557,40 @@ def main() -> None:
             jobs[f"vanilla/{seed}"] = ([], lambda sd=sd, seed=seed: train(
                 wog, "vanilla", sd / "vanilla", args.steps, seed, data, args.set, th))
             ckpts["vanilla"].append(sd / "vanilla")
-    log(f"training: {len(jobs)} runs, {args.parallel} at a time")
+    # One job graph, seed by seed: a seed's evaluations wait on its trainings only, so (with --records) each seed is
+    # evaluated and saved while the next one trains, and a cut-off run keeps every seed it finished.
     outs = {f"{v}/{seed}": out / f"seed{seed}" / v for seed in seeds for v in ("wog-stage1",) + VARIANTS}
     steps_of = lambda name: args.steps if name.startswith("vanilla") else s1 if name.startswith("wog-stage1") else s2
-    secs = run_jobs(jobs, args.parallel, {n: (lambda n=n: train_progress(outs[n], steps_of(n))) for n in jobs})
+    progress = {n: (lambda n=n: train_progress(outs[n], steps_of(n))) for n in jobs}
+    trainings = list(jobs)
+    graph: dict[str, tuple[list[str], callable]] = {}
+    for i, seed in enumerate(seeds):
+        graph.update({n: jobs[n] for n in trainings if n.endswith(f"/{seed}")})
+        for v in variants:
+            ck = ckpts[v][i]
+            graph[f"eval {v}/{seed}"] = ([f"{v}/{seed}"], lambda ck=ck, v=v, seed=seed: (
+                log(f"evaluate {v} seed {seed}"), evaluate(wog, ck, ck / "eval", args))[1])
+            progress[f"eval {v}/{seed}"] = lambda ck=ck: eval_progress(ck / "eval")
+        if args.records:
+            graph[f"records/{seed}"] = ([f"eval {v}/{seed}" for v in variants], lambda seed=seed: (
+                save_records(out, args.records, [seed]), log(f"seed {seed}: records saved to {args.records}")))
+    graph["eval expert"] = ([], lambda: evaluate(wog, None, out / "expert", args))
+    progress["eval expert"] = lambda: eval_progress(out / "expert")
+    log(f"training: {len(trainings)} runs, closed loop: {len(variants) * len(seeds) + 1} evaluations, "
+        f"{args.parallel} at a time")
+    done = run_jobs(graph, args.parallel, progress)
+    secs = {n: done[n] for n in trainings}
     train_s: dict[str, list[float]] = {v: [] for v in variants}
     for seed in seeds:
         for v in variants:
             t = secs[f"{v}/{seed}"] + (secs[f"wog-stage1/{seed}"] if v != "vanilla" else 0.0)
             train_s[v].append(t)
-
-    # Seed by seed (every variant of a seed, then the next), so a cut-off run still has paired seeds; the expert last.
-    evals: dict[str, tuple[list[str], callable]] = {}
-    for i, seed in enumerate(seeds):
-        for v in variants:
-            ck = ckpts[v][i]
-            evals[f"{v}/{seed}"] = ([], lambda ck=ck, v=v, seed=seed: (log(f"evaluate {v} seed {seed}"),
-                                                                     evaluate(wog, ck, ck / "eval", args))[1])
-    evals["expert"] = ([], lambda: evaluate(wog, None, out / "expert", args))
-    log(f"closed loop: {len(evals)} evaluations, {args.parallel} at a time")
-    eval_dirs = {f"{v}/{seed}": ckpts[v][i] / "eval" for i, seed in enumerate(seeds) for v in variants}
-    eval_dirs["expert"] = out / "expert"
-    got = run_jobs(evals, args.parallel, {n: (lambda n=n: eval_progress(eval_dirs[n])) for n in evals})
+    got = {n.removeprefix("eval "): r for n, r in done.items() if n.startswith("eval ")}
     results: dict[str, list[dict]] = {"expert": [got["expert"]]}
     for v in variants:
         results[v] = [got[f"{v}/{seed}"] for seed in seeds]
-    summary = {"seeds": seeds, "steps": args.steps, "eval_episodes": args.eval_episodes, "tasks": tasks,
+    summary = {"seeds": seeds, "steps": args.steps, "stage1_steps": s1, "eval_episodes": args.eval_episodes,
+               "shift_episodes": args.shift_episodes or args.eval_episodes, "dtype": args.dtype, "tasks": tasks,
                "conditions": conditions, "train_seconds": train_s, "results": results,
                "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
                                         text=True).stdout.strip()}
@@ -571,6 +615,8 @@ def main() -> None:
                                                         enumerate(seeds) for v in variants}, "expert": out / "expert"})
     print(md)
     log(f"table {out / 'results.md'}, chart {out / 'results.png'}, raw {out / 'summary.json'}, page {page}")
+    if args.records:
+        finish_records(out, args.records, [data])
 
 
 if __name__ == "__main__":

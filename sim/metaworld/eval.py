@@ -147,7 +147,10 @@ def markdown(results: dict, tasks: list[str], title: str) -> str:
         lines.append(f"| {cond} | " + " | ".join(cells) + f" | **{100 * r['average']:.1f}** |")
     lines += [
         "",
-        f"Success rate in % [95% Wilson interval], {results['episodes_per_task']} episodes per task on MT1 seed "
+        f"Success rate in % [95% Wilson interval], {results['episodes_per_task']} episodes per task"
+        + (f" ({results['shift_episodes_per_task']} under a shift, the first layouts)"
+           if results.get("shift_episodes_per_task", results["episodes_per_task"]) != results["episodes_per_task"] else "")
+        + f" on MT1 seed "
         f"{results['seed']} layouts; policy: {results['policy']}; "
         + ("the scripted expert, closed loop (one action per step, no server). " if results["expert"] else
            f"chunks: execute {results['execute']} of the server's horizon, then re-plan. ")
@@ -165,6 +168,9 @@ def main(argv=None) -> int:
     ap.add_argument("--expert", action="store_true", help="run the scripted experts instead of a server (the ceiling)")
     ap.add_argument("--tasks", default=None, help="comma-separated tasks, 'all', or omit for the 10-task suite")
     ap.add_argument("--episodes", type=int, default=10, help="episodes per task (layout i mod 50)")
+    ap.add_argument("--shift-episodes", type=int, default=None,
+                    help="episodes per task under each shifted condition (default: --episodes); layouts 0..N-1, "
+                    "the first of the unshifted ones, so a shifted cell pairs with the same layouts unshifted")
     ap.add_argument("--seed", type=int, default=simlib.EVAL_SEED, help="MT1 seed of the held-out layouts (default 1)")
     ap.add_argument("--execute", type=int, default=8, help="actions executed per chunk before re-planning")
     ap.add_argument("--instruction", default=None,
@@ -185,8 +191,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--name", default=None, help="policy name for the table (default: server metadata or 'expert')")
     args = ap.parse_args(argv)
-    if args.episodes < 1 or args.execute < 1:
-        print("error: --episodes and --execute must be >= 1", file=sys.stderr)
+    if args.shift_episodes is None:
+        args.shift_episodes = args.episodes
+    if min(args.episodes, args.shift_episodes, args.execute) < 1:
+        print("error: --episodes, --shift-episodes and --execute must be >= 1", file=sys.stderr)
         return 2
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
     try:
@@ -221,6 +229,7 @@ def main(argv=None) -> int:
         "view": args.view,
         "image_size": args.size,
         "episodes_per_task": args.episodes,
+        "shift_episodes_per_task": args.shift_episodes,
         "expert": args.expert,
         "execute": 1 if args.expert else args.execute,
         "max_steps": None,
@@ -238,7 +247,7 @@ def main(argv=None) -> int:
             expert = simlib.expert_policy(task) if args.expert else None
             lays = simlib.layouts(task, args.seed)
             succ, steps, ends, videos, t0, queries, infer_s = [], [], [], [], time.perf_counter(), 0, 0.0
-            for i in range(args.episodes):
+            for i in range(args.episodes if cname == "none" else args.shift_episodes):
                 record = i < args.videos
                 if args.expert:
                     ep = run_expert_episode(env, expert, lays[i % len(lays)], record)

@@ -124,3 +124,24 @@ def test_stage_steps_split_the_variant_budget_between_the_stages():
     for bad in (0, 4500, 5000):
         with pytest.raises(SystemExit, match="--stage1-steps"):
             bench_sim.stage_steps(4500, bad)
+
+
+def test_records_of_a_finished_seed_are_saved_alone_and_restored(tmp_path):
+    """--records: a seed whose evaluations finished is saved without the seed still training; a later run restores
+    it (its runs count as trained and evaluated) and never overwrites what it already has."""
+    out, rec = tmp_path / "run", tmp_path / "records"
+    for seed in (0, 1):
+        (out / f"seed{seed}" / "vanilla" / "eval").mkdir(parents=True)
+        (out / f"seed{seed}" / "vanilla" / "bench_train.json").write_text('{"seconds": 60.0}')
+    (out / "seed0" / "vanilla" / "eval" / "results.json").write_text('{"conditions": {}}')
+    bench_sim.save_records(out, rec, [0])
+    assert (rec / "seed0" / "vanilla" / "results.json").exists()
+    assert (rec / "seed0" / "vanilla" / "bench_train.json").exists()
+    assert not (rec / "seed1").exists()
+    fresh = tmp_path / "fresh"
+    bench_sim.restore_records(rec, fresh)
+    assert (fresh / "seed0" / "vanilla" / "eval" / "results.json").read_text() == '{"conditions": {}}'
+    assert bench_sim.train("wog", "vanilla", fresh / "seed0" / "vanilla", 10, 0, fresh, []) == 60.0
+    (fresh / "seed0" / "vanilla" / "bench_train.json").write_text('{"seconds": 1.0}')
+    bench_sim.restore_records(rec, fresh)
+    assert (fresh / "seed0" / "vanilla" / "bench_train.json").read_text() == '{"seconds": 1.0}'

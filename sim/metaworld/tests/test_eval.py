@@ -101,3 +101,17 @@ def test_wilson_interval():
     # 10/10 used to land at 0.9999999999999999, under the rate, which the report's chart refused.
     for n in range(1, 31):
         assert simlib.wilson_interval(n, n)[1] == 1.0 and simlib.wilson_interval(0, n)[0] == 0.0
+
+
+def test_shifted_conditions_take_their_own_episode_count(tmp_path):
+    """--shift-episodes: fewer episodes under a shift, on the first of the unshifted layouts (so they pair)."""
+    rc = mw_eval.main(["--expert", "--tasks", "reach-v3", "--episodes", "2", "--shift-episodes", "1", "--videos", "0",
+                       "--shifts", "none,lighting", "--out", str(tmp_path)])
+    assert rc == 0
+    r = json.loads((tmp_path / "results.json").read_text())
+    assert (r["episodes_per_task"], r["shift_episodes_per_task"]) == (2, 1)
+    none, lit = (r["conditions"][c]["tasks"]["reach-v3"] for c in ("none", "lighting"))
+    assert (none["episodes"], lit["episodes"]) == (2, 1)
+    # The same first layout: the scripted expert ends at the same goal under the lighting shift.
+    assert lit["per_episode_end"][0]["goal"] == none["per_episode_end"][0]["goal"]
+    assert "(1 under a shift, the first layouts)" in (tmp_path / "results.md").read_text()
