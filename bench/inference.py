@@ -130,6 +130,11 @@ class Server:
         tail = Path(self.log.name).read_text(errors="replace")[-2000:]
         raise RuntimeError(f"wog serve --dtype {dtype} never opened its port:\n{tail}")
 
+    def dtype_line(self) -> str:
+        """The server log's `dtype auto: ...` line (which dtype `--dtype auto` chose, and why), or ''."""
+        log = Path(self.log.name).read_text(errors="replace")
+        return next((l[l.index("dtype auto:"):].strip() for l in log.splitlines() if "dtype auto:" in l), "")
+
     def load(self, loadgen: str, clients: int, requests: int, size: int = 128) -> dict:
         out = sh([loadgen, "load", "--url", f"ws://127.0.0.1:{self.port}", "--clients", str(clients), "--requests",
                   str(requests), "--warmup", "3", "--size", str(size)])
@@ -194,8 +199,13 @@ def main():
             servers = {}
             try:
                 # Started inside the try: a server that fails to start must not leave the others running.
+                # The f32 rows serve in f32, as `wog bench --dtypes f32` times; `auto` beside them, with the
+                # dtype its start-up chunk probe chose (the default a user gets).
                 for mb in (1, 8) if a.checkpoint else ():
-                    servers[mb] = Server(a.wog, a.checkpoint, th, mb)
+                    servers[mb] = Server(a.wog, a.checkpoint, th, mb, "f32")
+                if a.checkpoint:
+                    servers["auto"] = Server(a.wog, a.checkpoint, th, 1, "auto")
+                    cell["auto_choice"] = servers["auto"].dtype_line()
                 if a.int8:
                     ref_q, run_ort_q = torch_int8(ref), ort_int8(os.path.join(tmp, f"chunk{th}.onnx"), inputs, th)
                     servers["int8"] = Server(a.wog, a.checkpoint, th, 1, "int8")
@@ -206,6 +216,8 @@ def main():
                     if servers:
                         time.sleep(1)
                         rnd["serve_1"] = servers[1].load(a.loadgen, 1, a.requests)
+                        time.sleep(1)
+                        rnd["serve_auto"] = servers["auto"].load(a.loadgen, 1, a.requests)
                     time.sleep(1)
                     torch.set_num_threads(th)
                     rnd["torch"] = tr.breakdown(ref, cfg, 2, a.reps)[0]
@@ -226,7 +238,7 @@ def main():
                           rnd["onnxruntime_ms"], rnd.get("serve_1", {}).get("p50_ms"), file=sys.stderr)
                     cell["rounds"].append(rnd)
                 cell["serve"] = [dict(max_batch=mb, **s.load(a.loadgen, c, n)) for mb, s in servers.items()
-                                 if mb != "int8" for c, n in ((1, a.requests), (8, max(4, a.requests // 2)), (32, max(2, a.requests // 5)))]
+                                 if mb not in ("int8", "auto") for c, n in ((1, a.requests), (8, max(4, a.requests // 2)), (32, max(2, a.requests // 5)))]
             finally:
                 for s in servers.values():
                     s.close()
@@ -308,9 +320,14 @@ def report(raw: dict, a) -> str:
         if "serve_1" in rounds[0]:
             s1 = [r["serve_1"]["p50_ms"] for r in rounds]
             pol = [r["serve_1"]["policy_p50_ms"] for r in rounds]
-            md.append(f"\n`wog serve` (max_batch 1), 1 client, {a.requests} requests a round: p50 round trip "
+            md.append(f"\n`wog serve --dtype f32` (max_batch 1), 1 client, {a.requests} requests a round: p50 round trip "
                       f"**{spread(s1)} ms**, of which the server's forward pass {spread(pol)} ms; per round, serve p50 / "
                       f"`wog bench` whole chunk = **{spread([s / w for s, w in zip(s1, whole)])}**.")
+            if "serve_auto" in rounds[0]:
+                sa = [r["serve_auto"]["p50_ms"] for r in rounds]
+                md.append(f"\n`wog serve --dtype auto` (the default), 1 client: {cell.get('auto_choice') or 'no choice logged'}; "
+                          f"p50 round trip **{spread(sa)} ms**, per round / the f32 server's "
+                          f"{spread([x / y for x, y in zip(sa, s1)])}.")
             md.append("\n| max_batch | clients | requests | p50 (ms) | p99 (ms) | throughput (req/s) | server forward p50 (ms) |")
             md.append("|---|---|---|---|---|---|---|")
             for r in cell["serve"]:

@@ -11,7 +11,7 @@ The same preset, trainer, evaluation and tables as bench_sim.py (issue 12's comp
     no `observation.state` column); `--annotated` demos per task on the videos' layouts and view *with* actions
     (the annotated subset of the `va` strategy); 4 action-free videos per task on seed 3, every 2nd of them
     for the condition-space diagnostics. The frozen DINOv2-S feature cache of each.
- 2. per seed, every variant `--steps` optimizer steps in all (WoG: `--stage1-steps` in stage I, half by default,
+ 2. per seed, every variant `--steps` optimizer steps in all (WoG: `--stage1-steps` in stage I, a third by default,
     the rest in stage II):
       vanilla             flow loss from z, labelled demos only
       wog                 stage I + stage II on the labelled demos only
@@ -111,7 +111,7 @@ def main() -> None:
     ap.add_argument("--video-weight", type=float, default=0.5, help="the videos' share of a stage-II batch")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--steps", type=int, default=4000, help="optimizer steps per variant (WoG: stage I + stage II)")
-    ap.add_argument("--stage1-steps", type=int, default=None, help="WoG's stage I steps of --steps (default: half; bench_sim.py)")
+    ap.add_argument("--stage1-steps", type=int, default=None, help="WoG's stage I steps of --steps (default: a third; bench_sim.py)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--eval-episodes", type=int, default=10)
     ap.add_argument("--shifts", default="none,lighting,table,camera")

@@ -27,9 +27,10 @@ pub struct ServeArgs {
     pub resize: bool,
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Inference dtype: auto (bf16 where a start-up matmul probe finds it faster, else f32; the log says which
-    /// and why), f32, or bf16 (libtorch's autocast from the f32 weights: 1.6x faster chunks on an AVX512-BF16 CPU,
-    /// ~100x slower on one without fast bf16, BENCHMARKS.md), or int8 (the vision tower's linear layers in int8
+    /// Inference dtype: auto (on the CPU bf16 where this policy's chunk, timed in both at start-up, is at least
+    /// 10 % faster in it, else f32; the log says which and why), f32, or bf16 (libtorch's autocast from the f32
+    /// weights: 1.6x faster chunks on one AVX512-BF16 CPU, slower on a Zen 5 with it, ~100x slower on a CPU
+    /// without fast bf16, BENCHMARKS.md), or int8 (the vision tower's linear layers in int8
     /// on the CPU, at the ranges `wog quantize` stored in the checkpoint; an opt-in with a measured effect).
     #[arg(long, default_value = "auto")]
     pub dtype: String,

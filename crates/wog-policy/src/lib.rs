@@ -30,7 +30,7 @@ pub mod trained;
 
 pub use checkpoint::Checkpoint;
 pub use norm::{ActionNorm, StateNorm};
-pub use trained::{apply_ema, load_weights, TrainedPolicy, Weights};
+pub use trained::{apply_ema, load_weights, TrainedPolicy, Weights, AUTO_CHUNK_BF16_MAX_RATIO, AUTO_PROBE_ROUNDS};
 pub use wog_serve::{ActionChunk, AdaptiveEnsembler, ImageU8, Observation, ReplanExecutor, ServerMetadata};
 
 #[derive(Debug, thiserror::Error)]

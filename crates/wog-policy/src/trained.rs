@@ -9,6 +9,11 @@ use wog_model::{Policy, PolicyConfig};
 use wog_nn::{Kind, Tensor};
 use wog_serve::{ActionChunk, BackendError, Observation, PolicyBackend, ServeConfig, ServerMetadata};
 
+/// `--dtype auto` (CPU) picks bf16 only where the policy's median chunk takes at most this fraction of f32's.
+pub const AUTO_CHUNK_BF16_MAX_RATIO: f64 = 0.9;
+/// Timed chunks per dtype of the `--dtype auto` probe (after one warm-up each).
+pub const AUTO_PROBE_ROUNDS: usize = 3;
+
 /// Loads `model.safetensors` of a checkpoint into the policy: every tensor whose name and shape match.
 /// The VLM, future encoder and head must all be present; the predictor is taken when it fits (`strict`: always).
 pub fn load_weights(policy: &Policy, ckpt: &Checkpoint, strict: bool) -> Result<usize> {
@@ -107,8 +112,10 @@ impl TrainedPolicy {
     /// Loads a checkpoint (a `step-N` folder, its `checkpoints/` parent or a run's out_dir) on `device`
     /// (`cpu`, `cuda`, `cuda:N`) to act in `dtype`: `f32`, `bf16` (autocast from the f32 weights), `int8` (the
     /// vision tower's linear layers in int8 on the CPU, at the ranges `wog quantize` calibrated into the
-    /// checkpoint), or `auto` (bf16 only where a short matmul probe finds it faster; the log says which and why,
-    /// and an explicit `bf16` on a CPU without fast bf16 is warned about with the measured ratio).
+    /// checkpoint), or `auto` (on the CPU, bf16 only where this policy's own chunk is faster in it: a few
+    /// chunks timed in each at load, [`TrainedPolicy::probe_chunk_dtype`]; elsewhere a short matmul probe; the
+    /// log says which and why). An explicit `bf16` on a CPU without fast bf16 is warned about with the measured
+    /// ratio.
     pub fn load(path: &Path, device: &str, dtype: &str) -> Result<Self> {
         Self::load_with(path, device, dtype, Weights::Ema)
     }
@@ -118,6 +125,21 @@ impl TrainedPolicy {
         let device = wog_nn::parse_device(device)?;
         if dtype == "int8" {
             return Self::load_int8(path, device, weights);
+        }
+        if dtype == "auto" && device == wog_nn::Device::Cpu {
+            let (policy, ck) = load_model_with(path, device, weights)?;
+            let mut tp = Self::from_policy(policy, ActionNorm::from_checkpoint(&ck)?);
+            tp.compute = match tp.probe_chunk_dtype() {
+                Ok((kind, reason)) => {
+                    tracing::info!("{reason}");
+                    kind
+                }
+                Err(e) => {
+                    tracing::warn!("dtype auto: f32 (the chunk probe failed: {e})");
+                    Kind::Float
+                }
+            };
+            return Ok(tp);
         }
         let choice = wog_nn::autocast::resolve_dtype(dtype, device).map_err(|_| PolicyError::Dtype(dtype.into()))?;
         // A measured choice is logged (a slow bf16 as a warning); an explicit f32 is not news.
@@ -203,6 +225,59 @@ impl TrainedPolicy {
         };
         let cameras = policy.cfg.vlm.cameras.max(1) as usize;
         Self { policy: Mutex::new(policy), norm, meta, cameras, compute: Kind::Float, calls: 0.into(), rows: 0.into() }
+    }
+
+    /// `--dtype auto` on the CPU: times this policy's batch-1 chunk in f32 and in bf16 (autocast) on a grey frame,
+    /// one warm-up each and then [`AUTO_PROBE_ROUNDS`] alternating rounds, and returns bf16 only where its median
+    /// chunk takes at most [`AUTO_CHUNK_BF16_MAX_RATIO`] of f32's (bf16 changes the actions a little; a smaller gain
+    /// is not worth it), with the reason to log. The chunk, not a matmul: on an AVX512-BF16 Zen 5 a bf16 matmul ran
+    /// at 0.25x the f32 time while the policy's chunk was slower in bf16 (its casts, softmax and small GEMMs;
+    /// bench/results/inference.md). The counters of [`TrainedPolicy::stats`] start from zero after it.
+    pub fn probe_chunk_dtype(&mut self) -> Result<(Kind, String)> {
+        let s = self.image_size();
+        let frame = wog_serve::ImageU8::new(s, s, vec![128; s * s * 3]).map_err(PolicyError::Output)?;
+        let mut obs = Observation::new(frame.clone(), "probe the dtype");
+        obs.wrist_image = (self.cameras == 2).then_some(frame);
+        obs.state = self.meta.state_dim.map(|d| vec![0.0; d]);
+        obs.noise_seed = Some(0);
+        let mut chunk = |kind: Kind| -> Result<f64> {
+            self.compute = kind;
+            let t0 = std::time::Instant::now();
+            self.act(&obs)?;
+            Ok(t0.elapsed().as_secs_f64() * 1e3)
+        };
+        let (mut f32_ms, mut bf16_ms) = (Vec::new(), Vec::new());
+        chunk(Kind::Float)?;
+        chunk(Kind::BFloat16)?;
+        for _ in 0..AUTO_PROBE_ROUNDS {
+            f32_ms.push(chunk(Kind::Float)?);
+            bf16_ms.push(chunk(Kind::BFloat16)?);
+        }
+        self.compute = Kind::Float;
+        self.calls.store(0, Ordering::Relaxed);
+        self.rows.store(0, Ordering::Relaxed);
+        let median = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        let (f, b) = (median(&mut f32_ms), median(&mut bf16_ms));
+        let threads = wog_nn::get_num_threads();
+        Ok(if b <= AUTO_CHUNK_BF16_MAX_RATIO * f {
+            (
+                Kind::BFloat16,
+                format!("dtype auto: bf16 (a chunk took {b:.1} ms in bf16 against {f:.1} in f32 on {threads} threads)"),
+            )
+        } else {
+            (
+                Kind::Float,
+                format!("dtype auto: f32 (a chunk took {f:.1} ms in f32 against {b:.1} in bf16 on {threads} threads)"),
+            )
+        })
+    }
+
+    /// The compute dtype the policy acts in (f32, or bf16 by autocast; int8's layers are within f32).
+    pub fn compute(&self) -> Kind {
+        self.compute
     }
 
     /// Acts in `kind` (f32, or bf16 by autocast).

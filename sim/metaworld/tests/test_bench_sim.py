@@ -118,7 +118,7 @@ def test_low_label_mixture_masks_the_videos_actions(tmp_path):
 
 
 def test_stage_steps_split_the_variant_budget_between_the_stages():
-    assert bench_sim.stage_steps(6000, None) == (3000, 3000)
+    assert bench_sim.stage_steps(4500, None) == (1500, 3000)
     assert bench_sim.stage_steps(4500, 1500) == (1500, 3000)  # the main job's split
     assert sum(bench_sim.stage_steps(3001, None)) == 3001
     for bad in (0, 4500, 5000):
