@@ -395,6 +395,15 @@ def interval_tables(summary: dict, tasks: list[str], conditions: list[str], vari
             n = sum(int(r.size) for r in rs)
             cells.append(f"{m:.1f} [{lo:.1f}, {hi:.1f}] (n={n})")
         lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    # Each task's cell with its interval (the same bootstrap on that task alone), for the first condition.
+    c0 = conditions[0]
+    short = [t.removesuffix("-v3") for t in tasks]
+    per_task = [f"| {v} | " + " | ".join(
+        "{:.0f} [{:.0f}, {:.0f}]".format(*stats.suite_interval([r[i:i + 1] for r in runs[v][c0]])) for i in range(len(tasks)))
+        + " |" for v in ("expert", *variants) if runs[v][c0]]
+    if len(tasks) > 1 and per_task:
+        lines += ["", f"**Per task with 95 % interval, {c0}** (the same bootstrap on each task's episodes alone)", "",
+                  "| policy | " + " | ".join(short) + " |", "|---|" + "---|" * len(tasks), *per_task]
     diff_rows = []
     for a, b in pairs:
         cells = []

@@ -145,3 +145,14 @@ def test_records_of_a_finished_seed_are_saved_alone_and_restored(tmp_path):
     (fresh / "seed0" / "vanilla" / "bench_train.json").write_text('{"seconds": 1.0}')
     bench_sim.restore_records(rec, fresh)
     assert (fresh / "seed0" / "vanilla" / "bench_train.json").read_text() == '{"seconds": 1.0}'
+
+
+def test_interval_tables_give_each_task_its_interval():
+    tasks = ["reach-v3", "push-v3"]
+    summary = {"seeds": [0], "results": {"expert": [result({"reach-v3": 1.0, "push-v3": 1.0})],
+                                         "vanilla": [result({"reach-v3": 0.5, "push-v3": 0.0})]}}
+    md = "\n".join(bench_sim.interval_tables(summary, tasks, ["none"], ("vanilla",), ()))
+    assert "| policy | reach | push |" in md
+    # Two episodes of reach, one success: 50 % and a bootstrap interval that spans both outcomes.
+    assert "| vanilla | 50 [0, 100] | 0 [0, 0] |" in md
+    assert "| expert | 100 [100, 100] | 100 [100, 100] |" in md
