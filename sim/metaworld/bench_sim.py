@@ -92,13 +92,22 @@ def save_records(out: Path, records: Path, seeds: list[int] | None = None) -> No
         shutil.copyfile(out / "expert" / "results.json", records / "expert" / "results.json")
 
 
+# The largest comparison page (report.html, every rollout video inside) that finish_records copies into the records.
+REPORT_RECORD_MAX_BYTES = 10 << 20
+
+
 def finish_records(out: Path, records: Path, data: list[Path], extra: tuple[str, ...] = ()) -> None:
     """At the end of a comparison: every run's records, the tables, chart, page and raw summary (and `extra` files
     of `out`), and each dataset's expert_success.json (which layouts its episodes came from) into `records`."""
     save_records(out, records)
     for name in ("summary.json", "results.md", "results.png", "report.html", *extra):
-        if (out / name).exists():
-            shutil.copyfile(out / name, records / name)
+        if not (out / name).exists():
+            continue
+        if name == "report.html" and (out / name).stat().st_size > REPORT_RECORD_MAX_BYTES:
+            # The page embeds every rollout video (a 10-task, 3-seed comparison: 23 MB): too big for the records.
+            log(f"{out / name} ({(out / name).stat().st_size >> 20} MiB) stays out of the records")
+            continue
+        shutil.copyfile(out / name, records / name)
     for d in data:
         if (d / "expert_success.json").exists():
             shutil.copyfile(d / "expert_success.json", records / f"expert_success-{d.name}.json")
