@@ -122,14 +122,49 @@ impl TrainedPolicy {
 
     /// [`TrainedPolicy::load`] with the choice of [`Weights`] (`wog serve --raw-weights`).
     pub fn load_with(path: &Path, device: &str, dtype: &str, weights: Weights) -> Result<Self> {
-        let device = wog_nn::parse_device(device)?;
-        if dtype == "int8" {
-            return Self::load_int8(path, device, weights);
+        /// How the dtype is settled: known before loading, or by timing the loaded policy.
+        enum Compute {
+            Int8,
+            Probe,
+            Fixed(Kind),
         }
-        if dtype == "auto" && device == wog_nn::Device::Cpu {
-            let (policy, ck) = load_model_with(path, device, weights)?;
-            let mut tp = Self::from_policy(policy, ActionNorm::from_checkpoint(&ck)?);
-            tp.compute = match tp.probe_chunk_dtype() {
+        let device = wog_nn::parse_device(device)?;
+        // Settled before the weights are read where it can be, so a dtype the device cannot run fails fast.
+        let plan = match dtype {
+            "int8" if device != wog_nn::Device::Cpu => {
+                return Err(PolicyError::Dtype("int8 (the int8 kernels run on the CPU only)".into()))
+            }
+            "int8" => Compute::Int8,
+            "auto" if device == wog_nn::Device::Cpu => Compute::Probe,
+            _ => {
+                let choice =
+                    wog_nn::autocast::resolve_dtype(dtype, device).map_err(|_| PolicyError::Dtype(dtype.into()))?;
+                // A measured choice is logged (a slow bf16 as a warning); an explicit f32 is not news.
+                match choice.bf16_over_f32 {
+                    Some(r) if choice.kind == Kind::BFloat16 && r > 1.0 => tracing::warn!("{}", choice.reason),
+                    Some(_) => tracing::info!("{}", choice.reason),
+                    None => tracing::debug!("{}", choice.reason),
+                }
+                Compute::Fixed(choice.kind)
+            }
+        };
+        let (policy, ck) = load_model_with(path, device, weights)?;
+        if let Compute::Int8 = plan {
+            // The vision tower's linear layers in int8 at the checkpoint's calibrated ranges ([`crate::int8`]),
+            // everything else f32; before wrapping, which prepacks the layers left in f32.
+            let cal = crate::int8::read(&ck)?;
+            let n = crate::int8::apply(&policy, &cal)?;
+            tracing::info!(
+                "dtype int8: {n} vision-tower linear layers in int8 (calibrated on {} frames of {})",
+                cal.frames,
+                cal.source
+            );
+        }
+        let mut tp = Self::from_policy(policy, ActionNorm::from_checkpoint(&ck)?);
+        tp.compute = match plan {
+            Compute::Int8 => Kind::Float,
+            Compute::Fixed(kind) => kind,
+            Compute::Probe => match tp.probe_chunk_dtype() {
                 Ok((kind, reason)) => {
                     tracing::info!("{reason}");
                     kind
@@ -138,38 +173,9 @@ impl TrainedPolicy {
                     tracing::warn!("dtype auto: f32 (the chunk probe failed: {e})");
                     Kind::Float
                 }
-            };
-            return Ok(tp);
-        }
-        let choice = wog_nn::autocast::resolve_dtype(dtype, device).map_err(|_| PolicyError::Dtype(dtype.into()))?;
-        // A measured choice is logged (a slow bf16 as a warning); an explicit f32 is not news.
-        match choice.bf16_over_f32 {
-            Some(r) if choice.kind == Kind::BFloat16 && r > 1.0 => tracing::warn!("{}", choice.reason),
-            Some(_) => tracing::info!("{}", choice.reason),
-            None => tracing::debug!("{}", choice.reason),
-        }
-        let compute = choice.kind;
-        let (policy, ck) = load_model_with(path, device, weights)?;
-        let norm = ActionNorm::from_checkpoint(&ck)?;
-        Ok(Self::from_policy(policy, norm).with_compute(compute))
-    }
-
-    /// `--dtype int8`: the vision tower's linear layers in int8 at the checkpoint's calibrated ranges
-    /// ([`crate::int8`]), everything else f32. CPU only.
-    fn load_int8(path: &Path, device: wog_nn::Device, weights: Weights) -> Result<Self> {
-        if device != wog_nn::Device::Cpu {
-            return Err(PolicyError::Dtype("int8 (the int8 kernels run on the CPU only)".into()));
-        }
-        let (policy, ck) = load_model_with(path, device, weights)?;
-        let cal = crate::int8::read(&ck)?;
-        let n = crate::int8::apply(&policy, &cal)?;
-        tracing::info!(
-            "dtype int8: {n} vision-tower linear layers in int8 (calibrated on {} frames of {})",
-            cal.frames,
-            cal.source
-        );
-        let norm = ActionNorm::from_checkpoint(&ck)?;
-        Ok(Self::from_policy(policy, norm))
+            },
+        };
+        Ok(tp)
     }
 
     /// Wraps a policy already in memory (`norm`: how to un-normalise its chunks; `None` leaves them normalised).
