@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_sim as bs  # noqa: E402
 import report  # noqa: E402
+import summary_tables  # noqa: E402
 
 ROOT = bs.ROOT
 VARIANTS = ("vanilla", "wog", "wog-videos", "wog-va", "no-cotrain-videos")
@@ -214,10 +215,10 @@ def main() -> None:
     md = (f"Low-label regime: {args.labelled} labelled demos per task, {args.videos} action-free videos per task "
           f"(shift: {args.video_shift}), {args.view} view, {args.hold} steps held after success, {args.steps} "
           f"optimizer steps per variant.\n\n"
-          + bs.tables(summary, tasks, conditions, tuple(variants), pairs) + diagnostics_table(rows))
+          + summary_tables.tables(summary, tasks, conditions, tuple(variants), pairs) + diagnostics_table(rows))
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     (out / "results.md").write_text(md)
-    bs.bar_chart(summary, tasks, conditions, out / "results.png", tuple(variants))
+    summary_tables.bar_chart(summary, tasks, conditions, out / "results.png", tuple(variants))
     page = report.write_comparison_report(out, md, {**{f"{v} seed {s}": dirs[f"{v}/{s}"] / "eval" for s in seeds
                                                         for v in variants}, "expert": out / "expert"})
     print(md)

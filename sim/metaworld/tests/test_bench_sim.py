@@ -8,6 +8,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import bench_sim  # noqa: E402
+import summary_tables  # noqa: E402
 
 
 def result(rates: dict[str, float]) -> dict:
@@ -28,7 +29,7 @@ def test_success_table_reports_mean_and_sample_sd_over_seeds():
                         result({"reach-v3": 1.0, "push-v3": 0.5})],
         },
     }
-    md = bench_sim.tables(summary, tasks, ["none"])
+    md = summary_tables.tables(summary, tasks, ["none"])
     rows = {}
     for line in md.splitlines():
         if line.startswith("| "):
@@ -54,7 +55,7 @@ def test_offline_table_lists_each_checkpoint_with_its_spread():
         "vanilla": [{"flow_from_z": 0.25, "flow_with_future": None, "condition_cos_mean": None,
                      "condition_cos_per_query": None}],
     }
-    md = bench_sim.offline_table(rows, Path("/data/eval"))
+    md = summary_tables.offline_table(rows, Path("/data/eval"))
     lines = [line for line in md.splitlines() if line.startswith("| ")]
     assert lines[1] == "| wog | 0.4000 ± 0.1414 | 0.6000 ± 0.1414 | 0.7000 ± 0.1414 | 0.500 / 0.900 | 0.6000 ± 0.1414 |"
     assert lines[2] == "| vanilla | 0.2500 | - | - | - | - |"
@@ -98,7 +99,7 @@ def test_low_label_tables_report_its_own_variants_and_differences():
                     "wog-videos": [result({"reach-v3": 1.0, "push-v3": 0.5})]},
     }
     pairs = tuple(p for p in bench_lowlabel.PAIRS if set(p) <= {"vanilla", "wog-videos"})
-    md = bench_sim.tables(summary, tasks, ["none"], ("vanilla", "wog-videos"), pairs)
+    md = summary_tables.tables(summary, tasks, ["none"], ("vanilla", "wog-videos"), pairs)
     assert "| wog-videos | 100 | 50 | **75.0** |" in md
     # Episode for episode, WoG + videos solves reach where vanilla fails: +50 points on the suite.
     assert "| wog-videos − vanilla | +50.0 [" in md
@@ -151,7 +152,7 @@ def test_interval_tables_give_each_task_its_interval():
     tasks = ["reach-v3", "push-v3"]
     summary = {"seeds": [0], "results": {"expert": [result({"reach-v3": 1.0, "push-v3": 1.0})],
                                          "vanilla": [result({"reach-v3": 0.5, "push-v3": 0.0})]}}
-    md = "\n".join(bench_sim.interval_tables(summary, tasks, ["none"], ("vanilla",), ()))
+    md = "\n".join(summary_tables.interval_tables(summary, tasks, ["none"], ("vanilla",), ()))
     assert "| policy | reach | push |" in md
     # Two episodes of reach, one success: 50 % and a bootstrap interval that spans both outcomes.
     assert "| vanilla | 50 [0, 100] | 0 [0, 0] |" in md
