@@ -15,7 +15,7 @@ fn human(n: u64) -> String {
 
 pub fn run(model: &Path, json: bool) -> Result<()> {
     let cfg = PolicyConfig::from_file(model)?;
-    let c = wog_model::policy::count_params(&cfg)?;
+    let c = wog_model::params::count_params(&cfg)?;
     let rows: Vec<(String, u64)> = cfg
         .vlm
         .vision

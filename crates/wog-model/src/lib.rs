@@ -8,7 +8,8 @@
 //! - [`predictor`]: the condition predictor of stage II, 1 − cos toward O^c;
 //! - [`state_decoder`]: an optional training-only head regressing privileged state from z or the keypoints (an auxiliary loss);
 //! - [`losses`]: the objectives (L_I, L_II, vanilla, ablations) and which parameters train under each;
-//! - [`policy`]: composes them; `Policy::act` acts from the current frame only.
+//! - [`policy`]: composes them; `Policy::act` acts from the current frame only;
+//! - [`params`]: parameter counts per box from a config alone (`wog params`).
 
 pub mod config;
 pub mod encoders;
@@ -16,6 +17,7 @@ pub mod future;
 pub mod head;
 pub mod keypoints;
 pub mod losses;
+pub mod params;
 pub mod policy;
 pub mod predictor;
 mod query;

@@ -107,7 +107,7 @@ fn a_keypoint_tower_reads_the_pixels_beside_the_towers_features() {
         to_z: false,
     });
     let p = Policy::new(&cfg, Device::Cpu, 0).unwrap();
-    let counted = wog_model::policy::count_params(&cfg).unwrap().vlm();
+    let counted = wog_model::params::count_params(&cfg).unwrap().vlm();
     assert_eq!(counted, wog_nn::params::count_where(&p.vs, |n| n.starts_with("vlm.")), "`wog params` counts the tower");
     let img = p.prepare_images(&images(2, cfg.vlm.image_size)).unwrap();
     let feats = p.vlm.vision_features(&img).unwrap();

@@ -98,7 +98,7 @@ fn an_action_patch_must_divide_the_horizon() {
 
 fn counts_match(cfg: PolicyConfig) {
     let p = Policy::new(&cfg, Device::Cpu, 0).unwrap();
-    let counts = wog_model::policy::count_params(&cfg).unwrap();
+    let counts = wog_model::params::count_params(&cfg).unwrap();
     let allocated = |prefix: &str| wog_nn::params::count_where(&p.vs, |n| n.starts_with(prefix));
     assert_eq!(counts.vlm(), allocated("vlm."));
     assert_eq!(counts.future, allocated("future."));
@@ -111,7 +111,7 @@ fn counts_match(cfg: PolicyConfig) {
 fn paper_presets_have_the_published_sizes() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/models");
     let cfg = PolicyConfig::from_file(&root.join("paper.toml")).unwrap();
-    let c = wog_model::policy::count_params(&cfg).unwrap();
+    let c = wog_model::params::count_params(&cfg).unwrap();
     // OpenVLA-7B (Prismatic: DINOv2 ViT-L/14-reg + SigLIP So400m/14 fused, Llama-2 7B): 7,541,237,184.
     let openvla = c.openvla_checkpoint() as f64;
     assert!((openvla / 7_541_237_184.0 - 1.0).abs() < 0.01, "OpenVLA-size VLM: {openvla}");

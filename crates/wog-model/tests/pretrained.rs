@@ -62,7 +62,7 @@ fn openvla_checkpoint_builds_the_whole_vlm_as_the_reference() {
     let get = |n: &str| io.get(n).unwrap_or_else(|e| panic!("io.safetensors {n}: {e}"));
     assert_eq!(p.vlm.lm_cfg.hidden_size, 32);
     assert_eq!(p.vlm.lm_cfg.rope_theta, 50000.0, "text_config.rope_parameters.rope_theta");
-    assert_eq!(wog_model::policy::count_params(&cfg).unwrap().vlm(), vlm_params(&p), "`wog params` of this config");
+    assert_eq!(wog_model::params::count_params(&cfg).unwrap().vlm(), vlm_params(&p), "`wog params` of this config");
     // The cognition token is wog's (not in OpenVLA's file): the reference used a fixed one.
     let vars = p.vs.variables();
     let mut cog = vars["vlm.cognition_token"].shallow_clone();
@@ -137,7 +137,7 @@ fn smollm2_gguf_policy_matches_the_standalone_lm_and_trains_one_step() {
     let lm = wog_lm::load_gguf(&gguf, Device::Cpu, Kind::Float).unwrap();
     assert_eq!(p.vlm.lm_cfg, lm.config);
     assert_eq!(p.vlm.lm_cfg.hidden_size, 576);
-    assert_eq!(wog_model::policy::count_params(&cfg).unwrap().vlm(), vlm_params(&p), "`wog params` of smollm2.toml");
+    assert_eq!(wog_model::params::count_params(&cfg).unwrap().vlm(), vlm_params(&p), "`wog params` of smollm2.toml");
     // The policy's prompt is the GGUF tokenizer's encoding of the template (SmolLM2 adds no BOS).
     let tok = lm.tokenizer.as_ref().expect("SmolLM2's GGUF has a tokenizer");
     let text = "What action should the robot take to pick up the red block?";

@@ -30,7 +30,7 @@ fn reached(p: &Policy, prefix: &str) -> bool {
 fn its_count_is_what_is_allocated_and_the_trainable_rule_follows_its_weight() {
     let cfg = with_decoder(5);
     let p = Policy::new(&cfg, Device::Cpu, 0).unwrap();
-    let c = wog_model::policy::count_params(&cfg).unwrap();
+    let c = wog_model::params::count_params(&cfg).unwrap();
     let names = wog_nn::io::named_variables(&p.vs);
     let allocated: i64 =
         names.iter().filter(|(n, _)| n.starts_with("state_decoder.")).map(|(_, t)| t.numel() as i64).sum();
@@ -115,7 +115,7 @@ fn a_decoder_on_the_keypoints_trains_the_tower_and_not_the_lm() {
         to_z: false,
     });
     let p = Policy::new(&cfg, Device::Cpu, 0).unwrap();
-    let c = wog_model::policy::count_params(&cfg).unwrap();
+    let c = wog_model::params::count_params(&cfg).unwrap();
     assert_eq!(c.state_decoder, (12 * 16 + 16 + 16 * 5 + 5) as u64, "2 · 6 keypoint coordinates → 16 → 5");
     assert_eq!(c.trainable(), p.num_params());
     let obj = Objective::vanilla();

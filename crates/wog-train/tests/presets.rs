@@ -163,7 +163,7 @@ fn encoder_sets_compose_with_the_stages_and_train_only_their_projections() {
         let pc = c.policy_config().unwrap();
         assert_eq!(pc.future.encoders.iter().map(|e| e.arch.as_str()).collect::<Vec<_>>(), archs);
         assert!(
-            wog_model::policy::count_params(&pc).unwrap().frozen > 300_000_000,
+            wog_model::params::count_params(&pc).unwrap().frozen > 300_000_000,
             "{set}: paper-size frozen encoders"
         );
     }
