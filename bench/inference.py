@@ -212,7 +212,13 @@ def main():
                 for r in range(a.rounds):
                     # Each engine's idle worker threads (libgomp's, onnxruntime's) spin for a while after work: a
                     # pause between the phases keeps one from taking the cores of the next.
-                    rnd = {"wog": wog_breakdown(a.wog, a.model, a.reps, th, a.checkpoint)}
+                    rnd = {}
+                    if servers:
+                        # The served chunk is timed on both sides of `wog bench`'s (serve, bench, serve): the VM's
+                        # speed drifts within a round, and the mean of the two brackets cancels a steady drift.
+                        rnd["serve_1_before"] = servers[1].load(a.loadgen, 1, a.requests)
+                        time.sleep(1)
+                    rnd["wog"] = wog_breakdown(a.wog, a.model, a.reps, th, a.checkpoint)
                     if servers:
                         time.sleep(1)
                         rnd["serve_1"] = servers[1].load(a.loadgen, 1, a.requests)
@@ -262,6 +268,7 @@ def spread(xs):
 
 def report(raw: dict, a) -> str:
     peaks = raw["peaks_gflops"]
+    bracketed = any("serve_1_before" in r for c in raw["threads"].values() for r in c["rounds"])
     profile = ("release profile" if Path(raw["args"]["wog"]).parent.name == "release"
                else "dev profile, dependencies at opt-level 3")
     md = ["# Inference: one chunk at batch 1, wog beside PyTorch and onnxruntime (issue 14)\n",
@@ -272,7 +279,9 @@ def report(raw: dict, a) -> str:
           f"--rounds {a.rounds} --reps {a.reps} --threads {a.threads}{' --int8' if a.int8 else ''} --wog {a.wog} "
           f"--loadgen {a.loadgen}`; raw numbers in "
           f"`{Path(a.out).with_suffix('.json').name}`.",
-          f"- {a.rounds} rounds, each timing wog, one `wog serve` client, PyTorch and onnxruntime in turn (1 s apart), "
+          f"- {a.rounds} rounds, each timing "
+          + ("one `wog serve` client, wog, the client again, " if bracketed else "wog, one `wog serve` client, ")
+          + "PyTorch and onnxruntime in turn (1 s apart), "
           f"{a.reps} calls per part a round after 2 warm-ups: this VM's speed drifts by tens of percent from minute "
           "to minute, so ratios are taken within a round and reported as the median (min–max) over rounds. f32, "
           "batch 1. wog acts with the trained checkpoint; PyTorch = `bench/torch_reference.py` (eager, the same "
@@ -318,9 +327,14 @@ def report(raw: dict, a) -> str:
                   f"= {cell['onnx_max_abs_diff']:.1e}). Per round: wog / onnxruntime **{spread([w / o for w, o in zip(whole, ort)])}**, "
                   f"wog / PyTorch **{spread([w / t for w, t in zip(whole, T('whole chunk (act)'))])}**.")
         if "serve_1" in rounds[0]:
-            s1 = [r["serve_1"]["p50_ms"] for r in rounds]
-            pol = [r["serve_1"]["policy_p50_ms"] for r in rounds]
-            md.append(f"\n`wog serve --dtype f32` (max_batch 1), 1 client, {a.requests} requests a round: p50 round trip "
+            # Rounds of the serve-bench-serve order: a round's served p50 is the mean of the two around the bench.
+            both = lambda r, k: ((r["serve_1_before"][k] + r["serve_1"][k]) / 2 if "serve_1_before" in r  # noqa: E731
+                                 else r["serve_1"][k])
+            s1 = [both(r, "p50_ms") for r in rounds]
+            pol = [both(r, "policy_p50_ms") for r in rounds]
+            order = (f"{a.requests} requests before and {a.requests} after `wog bench` each round (their mean)"
+                     if "serve_1_before" in rounds[0] else f"{a.requests} requests a round, after `wog bench`")
+            md.append(f"\n`wog serve --dtype f32` (max_batch 1), 1 client, {order}: p50 round trip "
                       f"**{spread(s1)} ms**, of which the server's forward pass {spread(pol)} ms; per round, serve p50 / "
                       f"`wog bench` whole chunk = **{spread([s / w for s, w in zip(s1, whole)])}**.")
             if "serve_auto" in rounds[0]:
