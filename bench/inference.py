@@ -333,7 +333,7 @@ def report(raw: dict, a) -> str:
             s1 = [both(r, "p50_ms") for r in rounds]
             pol = [both(r, "policy_p50_ms") for r in rounds]
             order = (f"{a.requests} requests before and {a.requests} after `wog bench` each round (their mean)"
-                     if "serve_1_before" in rounds[0] else f"{a.requests} requests a round, after `wog bench`")
+                     if bracketed else f"{a.requests} requests a round, after `wog bench`")
             md.append(f"\n`wog serve --dtype f32` (max_batch 1), 1 client, {order}: p50 round trip "
                       f"**{spread(s1)} ms**, of which the server's forward pass {spread(pol)} ms; per round, serve p50 / "
                       f"`wog bench` whole chunk = **{spread([s / w for s, w in zip(s1, whole)])}**.")
