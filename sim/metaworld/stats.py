@@ -89,29 +89,51 @@ def paired_table(rows: list, header: str, base_name: str, tasks: list[str], cond
         print(f"| {label} | {k}/{n}, {100 * k / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] | {d} |")
 
 
-def main() -> None:
-    """`stats.py A.json B.json [...]`: each eval.py results.json's suite average with its interval, and every
-    policy after the first against the first, paired on the layouts (one training seed each; the same layouts)."""
-    import argparse
+def load_policy(arg: str, cond: str) -> tuple[list[np.ndarray], list[str]]:
+    """One policy on the command line: its training seeds' eval.py results.json files joined by commas, in seed
+    order -> (per seed [tasks, episodes] outcomes of `cond`, the task names). The tasks are the first file's."""
     import json
     from pathlib import Path
 
-    ap = argparse.ArgumentParser(description=main.__doc__)
-    ap.add_argument("results", nargs="+", type=Path, help="eval.py results.json files (the first is the reference)")
-    ap.add_argument("--cond", default="none", help="visual condition to compare (default: none)")
-    args = ap.parse_args()
-    res = [json.loads(p.read_text()) for p in args.results]
-    tasks = list(res[0]["conditions"][args.cond]["tasks"])
-    runs = [outcomes(r, args.cond, tasks) for r in res]
-    for p, x in zip(args.results, runs):
+    paths = [Path(p) for p in arg.split(",") if p]
+    res = [json.loads(p.read_text()) for p in paths]
+    tasks = list(res[0]["conditions"][cond]["tasks"]) if cond in res[0]["conditions"] else []
+    runs = []
+    for p, r in zip(paths, res):
+        x = outcomes(r, cond, tasks) if tasks else None
         if x is None:
-            raise SystemExit(f"error: {p}: no per-episode outcomes for condition {args.cond!r} of tasks {tasks}")
-    print(f"{'results':<60} {'avg [95 %]':>22} {'vs first, paired':>24}   per task")
-    for i, (p, x) in enumerate(zip(args.results, runs)):
-        m, lo, hi = suite_interval([x])
-        diff = "" if i == 0 else "{:+.1f} [{:+.1f}, {:+.1f}]".format(*paired_difference([x], [runs[0]]))
-        cells = " ".join(f"{100 * v:.0f}" for v in x.mean(axis=1))
-        print(f"{str(p):<60} {f'{m:.1f} [{lo:.1f}, {hi:.1f}]':>22} {diff:>24}   {cells}")
+            raise SystemExit(f"error: {p}: no per-episode outcomes for condition {cond!r} of tasks {tasks}")
+        runs.append(x)
+    return runs, tasks
+
+
+def main() -> None:
+    """`stats.py A B [...]`: each policy's suite average with its interval, and every policy after the first
+    against the first, paired on training seeds and layouts. A policy is one eval.py results.json, or its
+    training seeds' files joined by commas (`s0.json,s1.json,s2.json`; the same seed order for every policy)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("policies", nargs="+", help="eval.py results.json files, one policy each (comma-joined: its "
+                    "training seeds); the first is the reference")
+    ap.add_argument("--cond", default="none", help="visual conditions to compare, comma-separated (default: none)")
+    args = ap.parse_args()
+    for cond in args.cond.split(","):
+        pols = [load_policy(a, cond) for a in args.policies]
+        tasks = pols[0][1]
+        print(f"condition {cond}: {len(tasks)} tasks ({', '.join(tasks)})")
+        print(f"{'policy':<60} {'seeds':>5} {'episodes':>8} {'avg [95 %]':>22} {'vs first, paired':>24}   per task")
+        ref = pols[0][0]
+        for arg, (runs, t) in zip(args.policies, pols):
+            if t != tasks:
+                raise SystemExit(f"error: {arg}: tasks {t} differ from the first policy's {tasks}")
+            m, lo, hi = suite_interval(runs)
+            diff = "" if runs is ref else "{:+.1f} [{:+.1f}, {:+.1f}]".format(*paired_difference(runs, ref))
+            cells = " ".join(f"{100 * v:.0f}" for v in _stack(runs).mean(axis=(0, 2)))
+            first = arg.split(",")[0]
+            name = first if len(first) <= 60 else "…" + first[-59:]
+            eps = sum(r.size for r in runs)
+            print(f"{name:<60} {len(runs):>5} {eps:>8} {f'{m:.1f} [{lo:.1f}, {hi:.1f}]':>22} {diff:>24}   {cells}")
 
 
 if __name__ == "__main__":

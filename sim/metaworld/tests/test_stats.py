@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -57,3 +58,24 @@ def test_paired_table_rows_count_successes_and_differ_from_the_first(tmp_path, c
     assert len(lines) == 4, lines  # header, rule, two rows: the missing file is skipped
     assert lines[2].startswith("| base | 1/4, 25 % [") and lines[2].endswith("|  |")
     assert lines[3].startswith("| other | 3/4, 75 % [") and "| +50.0 [" in lines[3]
+
+
+def test_cli_pairs_policies_over_their_training_seeds(tmp_path, monkeypatch, capsys):
+    def results(path, per_episode):
+        path.write_text(json.dumps({"conditions": {"none": {"tasks": {"reach-v3": {"per_episode": per_episode}}}}}))
+        return str(path)
+
+    a = ",".join([results(tmp_path / "a0.json", [True, False, False, False]),
+                  results(tmp_path / "a1.json", [True, True, False, False])])
+    b = ",".join([results(tmp_path / "b0.json", [True, True, True, True]),
+                  results(tmp_path / "b1.json", [True, True, True, True])])
+    monkeypatch.setattr(sys, "argv", ["stats.py", a, b])
+    stats.main()
+    rows = capsys.readouterr().out.splitlines()[2:]
+    assert len(rows) == 2, rows
+    assert rows[0].split()[1:4] == ["2", "8", "37.5"], rows[0]  # two seeds, 8 episodes, 3 of 8
+    assert rows[1].split()[1:4] == ["2", "8", "100.0"], rows[1]
+    assert "+62.5 [" in rows[1]  # b − a over both seeds, paired
+    monkeypatch.setattr(sys, "argv", ["stats.py", a, b.split(",")[0]])
+    with pytest.raises(ValueError, match="same seeds"):
+        stats.main()
