@@ -85,30 +85,48 @@ def episode(env, client, task, instruction, layout, memorised_goal, execute) -> 
             "closest_to_memorised": round(closest_mem[0], 4)}
 
 
-def first_frames(data: Path, episodes: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(first decoded frame [H, W, 3] uint8, first 16 recorded actions [16, 4]) of each of the first `episodes`
-    episodes of the LeRobot v3.0 dataset `data` (one task, one video file: what gen_demos.py writes)."""
+def first_frames(data: Path, task: str, episodes: int) -> list[tuple[np.ndarray, np.ndarray, tuple[int, int]]]:
+    """(first decoded frame [H, W, 3] uint8, first 16 recorded actions [16, 4], (MT1 seed, layout) it was
+    recorded on) of each of the first `episodes` episodes of `task` in the LeRobot v3.0 dataset `data` that
+    gen_demos.py wrote (one task or several: its expert_success.json says which episode is which layout)."""
     import av
     import pyarrow.parquet as pq
 
-    rows = pq.read_table(sorted(data.glob("data/*/*.parquet"))[0], columns=["index", "episode_index", "action"]).to_pydict()
-    starts: dict[int, int] = {}
-    actions: dict[int, list] = {}
-    for idx, ep, a in zip(rows["index"], rows["episode_index"], rows["action"]):
-        starts.setdefault(ep, idx)
-        actions.setdefault(ep, []).append(a)
-    with av.open(str(sorted(data.glob("videos/observation.image/*/*.mp4"))[0])) as c:
-        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
-    return [(frames[starts[ep]], np.asarray(actions[ep][:16], dtype=np.float32)) for ep in sorted(starts)[:episodes]]
+    info = json.loads((data / "expert_success.json").read_text())
+    if task not in info["tasks"]:
+        raise SystemExit(f"error: {data} has no {task} demos (it has {', '.join(info['tasks'])})")
+    if info.get("start_jitter") or info.get("object_cycle"):
+        raise SystemExit(f"error: {data} was recorded from jittered starts or recombined layouts: a fresh render "
+                         "of the MT1 layout is not its first frame")
+    recorded = info["tasks"][task]["episodes"][:episodes]
+    meta = pq.read_table(sorted(data.glob("meta/episodes/*/*.parquet"))).to_pydict()
+    row = {ep: i for i, ep in enumerate(meta["episode_index"])}
+    fps = json.loads((data / "meta/info.json").read_text())["fps"]
+    rows = pq.read_table(sorted(data.glob("data/*/*.parquet")), columns=["index", "action"]).to_pydict()
+    action = dict(zip(rows["index"], rows["action"]))
+    frames: dict[tuple[int, int], list[np.ndarray]] = {}
+    out = []
+    for e in recorded:
+        i = row[e["episode_index"]]
+        key = (meta["videos/observation.image/chunk_index"][i], meta["videos/observation.image/file_index"][i])
+        if key not in frames:
+            with av.open(str(data / f"videos/observation.image/chunk-{key[0]:03d}/file-{key[1]:03d}.mp4")) as c:
+                frames[key] = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+        first = round(meta["videos/observation.image/from_timestamp"][i] * fps)
+        start = meta["dataset_from_index"][i]
+        acts = np.asarray([action[start + k] for k in range(16)], dtype=np.float32)
+        out.append((frames[key][first], acts, (e["seed"], e["layout"])))
+    return out
 
 
-def frame_check(env, client, instruction, train, data: Path, n: int) -> dict:
-    """The first chunk from each training episode's stored (decoded) and rendered first frame, against the expert."""
-    stored = first_frames(data, n)
-    mean_action = np.mean(np.concatenate([a for _, a in stored]), axis=0)
+def frame_check(env, client, task: str, instruction: str, data: Path, n: int) -> dict:
+    """The first chunk from each of `task`'s first `n` training episodes' stored (decoded) and rendered first
+    frame, against the expert's recorded chunk."""
+    stored = first_frames(data, task, n)
+    mean_action = np.mean(np.concatenate([a for _, a, _ in stored]), axis=0)
     out = {"decoded": [], "rendered": [], "mean_action": [], "pixel_mean_abs": [], "pixel_max_abs": []}
-    for j, (frame, expert) in enumerate(stored):
-        render, obs = env.reset(train[j])
+    for frame, expert, (seed, layout) in stored:
+        render, obs = env.reset(simlib.layouts(task, seed)[layout])
         for name, img in (("decoded", frame), ("rendered", render)):
             a = np.asarray(client.infer({"observation/image": img, "observation/state": simlib.proprio(obs),
                                          "prompt": instruction})["actions"])[:len(expert)]
@@ -192,7 +210,7 @@ def main(argv=None) -> int:
                "eval_seed": args.eval_seed, "train_layouts": args.train_layouts, "view": args.view,
                "episodes": {c: [] for c in CONDITIONS}}
         if args.data is not None:
-            res["frame_check"] = frame_check(env, client, instruction, train, args.data, args.train_layouts)
+            res["frame_check"] = frame_check(env, client, args.task, instruction, args.data, args.train_layouts)
             print(frame_table(res["frame_check"]), flush=True)
         t0 = time.perf_counter()
         train_vecs = [simlib.layout_vec(t) for t in train[:args.train_layouts]]

@@ -45,18 +45,23 @@ def test_partner_skips_training_layouts_a_swap_would_make_impossible():
         assert 0 <= j < 20
 
 
-def test_first_frames_are_each_episodes_stored_first_frame_and_chunk(tmp_path):
+def test_first_frames_are_each_of_the_tasks_episodes_stored_first_frame_and_chunk(tmp_path):
+    """In a dataset of two tasks, the second task's episodes: their stored first frames are the renders of that
+    task's training layouts, and their chunks the expert's there (a one-task reader took the first task's)."""
     import gen_demos
 
     out = tmp_path / "ll"
-    assert gen_demos.main(["--tasks", "reach-v3", "--episodes", "2", "--pix-fmt", "yuv444p", "--crf", "0",
+    assert gen_demos.main(["--tasks", "reach-v3,push-v3", "--episodes", "2", "--pix-fmt", "yuv444p", "--crf", "0",
                            "--no-progress", "--out", str(out)]) == 0
-    got = counterfactual.first_frames(out, 2)
-    env = simlib.EpisodeEnv("reach-v3")
-    expert = simlib.expert_policy("reach-v3")
-    for (frame, actions), lay in zip(got, simlib.layouts("reach-v3", 0)[:2]):
+    got = counterfactual.first_frames(out, "push-v3", 2)
+    assert [layout for _, _, layout in got] == [(0, 0), (0, 1)]
+    env = simlib.EpisodeEnv("push-v3")
+    expert = simlib.expert_policy("push-v3")
+    for (frame, actions, _), lay in zip(got, simlib.layouts("push-v3", 0)[:2]):
         img, obs = env.reset(lay)
-        assert np.abs(frame.astype(int) - img.astype(int)).max() <= 3
+        # lossless: the frame is the render, but for push's green goal dot, which a fresh reset draws about a
+        # pixel away from where the recording had it (a handful of pixels; reach's frames differ in hundreds)
+        assert (np.abs(frame.astype(int) - img.astype(int)).max(axis=2) > 20).sum() <= 12
         assert actions.shape == (16, 4)
         np.testing.assert_allclose(actions[0], np.clip(expert.get_action(obs), -1, 1), atol=1e-6)
     env.close()
