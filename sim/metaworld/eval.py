@@ -56,11 +56,20 @@ def connect(host: str, port: int, timeout_s: float, api_key: str | None = None):
             time.sleep(0.5)
 
 
+def yuv420p(img: np.ndarray) -> np.ndarray:
+    """The frame through the yuv420p round trip that an h264 demo's frames went through (chroma at half the
+    resolution each way; no quantisation): what training saw of a marker a few pixels wide."""
+    import av
+
+    return av.VideoFrame.from_ndarray(img, format="rgb24").reformat(format="yuv420p").to_ndarray(format="rgb24")
+
+
 def run_policy_episode(env, client, instruction, layout, execute, send_env_state, record, privileged=False,
-                       on_step=None) -> dict:
+                       on_step=None, send_frame=None) -> dict:
     """One closed-loop episode. `privileged`: the server's policy takes the 39-D environment observation as its
     state (the privileged-state oracle, announced by metadata state_dim == 39): it goes out as observation/state.
-    `on_step(obs)`, when given, sees the observation after every step (a diagnostic's own measurements)."""
+    `on_step(obs)`, when given, sees the observation after every step (a diagnostic's own measurements).
+    `send_frame(img)`, when given, is what the policy is sent of each rendered frame (e.g. `yuv420p`)."""
     img, obs = env.reset(layout)
     first = obs
     frames = [img] if record else []
@@ -69,7 +78,7 @@ def run_policy_episode(env, client, instruction, layout, execute, send_env_state
     while steps < env.max_steps:
         if not plan:
             req = {
-                "observation/image": img,
+                "observation/image": img if send_frame is None else send_frame(img),
                 "observation/state": np.asarray(obs, dtype=np.float32) if privileged else simlib.proprio(obs),
                 "prompt": instruction,
             }
@@ -188,6 +197,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-steps", type=int, default=None, help="episode cap (default: the env's max_path_length, 500); smoke tests only")
     ap.add_argument("--videos", type=int, default=1, help="mp4s of the first N episodes per task and condition")
     ap.add_argument("--send-env-state", action="store_true", help="also send the 39-D env obs (for random_server --policy expert)")
+    ap.add_argument("--yuv420p", action="store_true", help="send each frame through the yuv420p round trip of the "
+                    "h264 demos (a diagnostic: does the policy act better on frames like those it trained on?)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--name", default=None, help="policy name for the table (default: server metadata or 'expert')")
     args = ap.parse_args(argv)
@@ -232,6 +243,7 @@ def main(argv=None) -> int:
         "shift_episodes_per_task": args.shift_episodes,
         "expert": args.expert,
         "execute": 1 if args.expert else args.execute,
+        "yuv420p": args.yuv420p,
         "max_steps": None,
         "conditions": {},
     }
@@ -253,7 +265,7 @@ def main(argv=None) -> int:
                     ep = run_expert_episode(env, expert, lays[i % len(lays)], record)
                 else:
                     ep = run_policy_episode(env, client, instruction, lays[i % len(lays)], args.execute, args.send_env_state,
-                                            record, privileged=privileged)
+                                            record, privileged=privileged, send_frame=yuv420p if args.yuv420p else None)
                 succ.append(ep["success"])
                 steps.append(ep["steps"])
                 ends.append({"closest": ep["closest"], **ep["final"]})

@@ -115,3 +115,16 @@ def test_shifted_conditions_take_their_own_episode_count(tmp_path):
     # The same first layout: the scripted expert ends at the same goal under the lighting shift.
     assert lit["per_episode_end"][0]["goal"] == none["per_episode_end"][0]["goal"]
     assert "(1 under a shift, the first layouts)" in (tmp_path / "results.md").read_text()
+
+
+def test_yuv420p_keeps_flat_colour_and_smears_a_one_pixel_marker():
+    """The codec diagnostic's round trip: a flat grey frame comes back within a grey level; a one-pixel red dot
+    (a goal marker at 128 px) loses most of its red to its 2×2 chroma block, as in the h264 demos."""
+    flat = np.full((8, 8, 3), 120, np.uint8)
+    assert np.abs(mw_eval.yuv420p(flat).astype(int) - 120).max() <= 1
+    dot = flat.copy()
+    dot[3, 3] = [255, 0, 0]
+    out = mw_eval.yuv420p(dot).astype(int)
+    assert out.shape == (8, 8, 3)
+    assert out[3, 3, 0] - out[3, 3, 1] < (255 - 0) / 2  # the dot's red against green, halved or worse
+    assert out[2, 2, 0] != 120 or out[2, 3, 0] != 120  # and spread over its chroma block
