@@ -104,18 +104,23 @@ def first_frames(data: Path, task: str, episodes: int) -> list[tuple[np.ndarray,
     fps = json.loads((data / "meta/info.json").read_text())["fps"]
     rows = pq.read_table(sorted(data.glob("data/*/*.parquet")), columns=["index", "action"]).to_pydict()
     action = dict(zip(rows["index"], rows["action"]))
-    frames: dict[tuple[int, int], list[np.ndarray]] = {}
+    # where each episode's first frame sits: (video chunk, file) and the frame's position in that file
+    at = [((meta["videos/observation.image/chunk_index"][i], meta["videos/observation.image/file_index"][i]),
+           round(meta["videos/observation.image/from_timestamp"][i] * fps)) for i in (row[e["episode_index"]] for e in recorded)]
+    frames: dict[tuple[tuple[int, int], int], np.ndarray] = {}
+    for key in sorted({k for k, _ in at}):
+        wanted = {n for k, n in at if k == key}
+        with av.open(str(data / f"videos/observation.image/chunk-{key[0]:03d}/file-{key[1]:03d}.mp4")) as c:
+            for n, f in enumerate(c.decode(video=0)):  # decoded in order, only the first frames kept
+                if n in wanted:
+                    frames[key, n] = f.to_ndarray(format="rgb24")
+                if n >= max(wanted):
+                    break
     out = []
-    for e in recorded:
-        i = row[e["episode_index"]]
-        key = (meta["videos/observation.image/chunk_index"][i], meta["videos/observation.image/file_index"][i])
-        if key not in frames:
-            with av.open(str(data / f"videos/observation.image/chunk-{key[0]:03d}/file-{key[1]:03d}.mp4")) as c:
-                frames[key] = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
-        first = round(meta["videos/observation.image/from_timestamp"][i] * fps)
-        start = meta["dataset_from_index"][i]
+    for e, spot in zip(recorded, at):
+        start = meta["dataset_from_index"][row[e["episode_index"]]]
         acts = np.asarray([action[start + k] for k in range(16)], dtype=np.float32)
-        out.append((frames[key][first], acts, (e["seed"], e["layout"])))
+        out.append((frames[spot], acts, (e["seed"], e["layout"])))
     return out
 
 
