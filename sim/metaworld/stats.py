@@ -89,20 +89,15 @@ def paired_table(rows: list, header: str, base_name: str, tasks: list[str], cond
         print(f"| {label} | {k}/{n}, {100 * k / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] | {d} |")
 
 
-def load_policy(arg: str, cond: str) -> tuple[list[np.ndarray], list[str]]:
-    """One policy on the command line: its training seeds' eval.py results.json files joined by commas, in seed
-    order -> (per seed [tasks, episodes] outcomes of `cond`, the task names). The tasks are the first file's."""
-    import json
-    from pathlib import Path
-
-    paths = [Path(p) for p in arg.split(",") if p]
-    res = [json.loads(p.read_text()) for p in paths]
-    tasks = list(res[0]["conditions"][cond]["tasks"]) if cond in res[0]["conditions"] else []
+def policy_outcomes(files: list[tuple[str, dict]], cond: str) -> tuple[list[np.ndarray], list[str]]:
+    """One policy's training seeds, (path, eval.py results) in seed order -> (per seed [tasks, episodes] outcomes
+    of `cond`, the task names). The tasks are the first file's."""
+    tasks = list(files[0][1]["conditions"].get(cond, {}).get("tasks", {}))
     runs = []
-    for p, r in zip(paths, res):
-        x = outcomes(r, cond, tasks) if tasks else None
+    for path, res in files:
+        x = outcomes(res, cond, tasks) if tasks else None
         if x is None:
-            raise SystemExit(f"error: {p}: no per-episode outcomes for condition {cond!r} of tasks {tasks}")
+            raise SystemExit(f"error: {path}: no per-episode outcomes for condition {cond!r} of tasks {tasks}")
         runs.append(x)
     return runs, tasks
 
@@ -112,25 +107,28 @@ def main() -> None:
     against the first, paired on training seeds and layouts. A policy is one eval.py results.json, or its
     training seeds' files joined by commas (`s0.json,s1.json,s2.json`; the same seed order for every policy)."""
     import argparse
+    import json
+    from pathlib import Path
 
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("policies", nargs="+", help="eval.py results.json files, one policy each (comma-joined: its "
                     "training seeds); the first is the reference")
     ap.add_argument("--cond", default="none", help="visual conditions to compare, comma-separated (default: none)")
     args = ap.parse_args()
+    files = [[(p, json.loads(Path(p).read_text())) for p in arg.split(",") if p] for arg in args.policies]
     for cond in args.cond.split(","):
-        pols = [load_policy(a, cond) for a in args.policies]
+        pols = [policy_outcomes(f, cond) for f in files]
         tasks = pols[0][1]
         print(f"condition {cond}: {len(tasks)} tasks ({', '.join(tasks)})")
         print(f"{'policy':<60} {'seeds':>5} {'episodes':>8} {'avg [95 %]':>22} {'vs first, paired':>24}   per task")
         ref = pols[0][0]
-        for arg, (runs, t) in zip(args.policies, pols):
+        for f, (runs, t) in zip(files, pols):
+            first = f[0][0]
             if t != tasks:
-                raise SystemExit(f"error: {arg}: tasks {t} differ from the first policy's {tasks}")
+                raise SystemExit(f"error: {first}: tasks {t} differ from the first policy's {tasks}")
             m, lo, hi = suite_interval(runs)
             diff = "" if runs is ref else "{:+.1f} [{:+.1f}, {:+.1f}]".format(*paired_difference(runs, ref))
             cells = " ".join(f"{100 * v:.0f}" for v in _stack(runs).mean(axis=(0, 2)))
-            first = arg.split(",")[0]
             name = first if len(first) <= 60 else "…" + first[-59:]
             eps = sum(r.size for r in runs)
             print(f"{name:<60} {len(runs):>5} {eps:>8} {f'{m:.1f} [{lo:.1f}, {hi:.1f}]':>22} {diff:>24}   {cells}")
