@@ -343,7 +343,7 @@ def main() -> None:
     ap.add_argument("--pix-fmt", default="yuv444p", choices=("yuv420p", "yuv444p"),
                     help="video pixel format when generating the data (gen_demos.py --pix-fmt; with --crf 0, the "
                     "recipe's lossless recording: the policy trains on the frames the simulator renders when it acts, "
-                    "+6.5 points over LeRobot's yuv420p at crf 23, RESULTS.md thirty-fifth session)")
+                    "vanilla +8.3 points over LeRobot's yuv420p at crf 23, RESULTS.md thirty-fifth session)")
     ap.add_argument("--crf", type=int, default=0, help="h264 quality when generating the data (gen_demos.py --crf; "
                     "0 with yuv444p is lossless)")
     ap.add_argument("--tasks", default=DEFAULT_TASKS)
