@@ -110,11 +110,12 @@ def first_frames(data: Path, task: str, episodes: int) -> list[tuple[np.ndarray,
     frames: dict[tuple[tuple[int, int], int], np.ndarray] = {}
     for key in sorted({k for k, _ in at}):
         wanted = {n for k, n in at if k == key}
+        last = max(wanted)
         with av.open(str(data / f"videos/observation.image/chunk-{key[0]:03d}/file-{key[1]:03d}.mp4")) as c:
             for n, f in enumerate(c.decode(video=0)):  # decoded in order, only the first frames kept
                 if n in wanted:
                     frames[key, n] = f.to_ndarray(format="rgb24")
-                if n >= max(wanted):
+                if n >= last:
                     break
     out = []
     for e, spot in zip(recorded, at):
