@@ -317,6 +317,23 @@ def run_jobs(jobs: dict[str, tuple[list[str], callable]], workers: int,
     return done
 
 
+def add_recording_args(ap: argparse.ArgumentParser) -> None:
+    """The recipe's recording and serving options, shared by every comparison (bench_sim, bench_lowlabel)."""
+    ap.add_argument("--pix-fmt", default="yuv444p", choices=("yuv420p", "yuv444p"),
+                    help="video pixel format when generating the data (gen_demos.py --pix-fmt; with --crf 0, the "
+                    "recipe's lossless recording: the policy trains on the frames the simulator renders when it acts, "
+                    "vanilla +8.3 points over LeRobot's yuv420p at crf 23, RESULTS.md thirty-fifth session)")
+    ap.add_argument("--crf", type=int, default=0, help="h264 quality when generating the data (gen_demos.py --crf; "
+                    "0 with yuv444p is lossless)")
+    ap.add_argument("--dtype", default="f32", help="`wog serve --dtype` of every evaluation (default f32, the dtype "
+                    "the policy trained in; `auto` lets the server choose for this CPU)")
+
+
+def recording_flags(args) -> list[str]:
+    """gen_demos.py's flags for the recording chosen by add_recording_args."""
+    return ["--pix-fmt", args.pix_fmt, "--crf", str(args.crf)]
+
+
 def parse_common(args, known: tuple[str, ...]) -> tuple[str, Path, list[str], list[str], list[int], list[str]]:
     """The options every comparison shares: the wog binary, the out folder (created), tasks, visual conditions,
     seeds and variants (each one of `known`)."""
@@ -340,12 +357,7 @@ def main() -> None:
                     "the data (gen_demos.py --hold; 30: the recipe's, RESULTS.md third session)")
     ap.add_argument("--view", default=None, help="camera view when generating the data (gen_demos.py --view); "
                     "evaluation always uses the data's own")
-    ap.add_argument("--pix-fmt", default="yuv444p", choices=("yuv420p", "yuv444p"),
-                    help="video pixel format when generating the data (gen_demos.py --pix-fmt; with --crf 0, the "
-                    "recipe's lossless recording: the policy trains on the frames the simulator renders when it acts, "
-                    "vanilla +8.3 points over LeRobot's yuv420p at crf 23, RESULTS.md thirty-fifth session)")
-    ap.add_argument("--crf", type=int, default=0, help="h264 quality when generating the data (gen_demos.py --crf; "
-                    "0 with yuv444p is lossless)")
+    add_recording_args(ap)
     ap.add_argument("--tasks", default=DEFAULT_TASKS)
     ap.add_argument("--seeds", default="0,1,2")
     # 4500 at batch 32, stage I 1500 + stage II 3000: where the main job's closed-loop curves flatten (vanilla from
@@ -372,8 +384,6 @@ def main() -> None:
     ap.add_argument("--sample-noise", type=float, default=None,
                     help="scale of the flow's initial noise when serving (default: the checkpoint's, 1; 0 = deterministic)")
     ap.add_argument("--threads", type=int, default=1, help="libtorch threads per training run and per server")
-    ap.add_argument("--dtype", default="f32", help="`wog serve --dtype` of every evaluation (default f32, the dtype "
-                    "the policy trained in; `auto` lets the server choose for this CPU)")
     ap.add_argument("--records", type=Path, default=None,
                     help="a folder in the repository (results/<name>): runs recorded there are restored instead of "
                     "trained again, and each finished seed's records, the tables, chart and page are saved back")
@@ -393,7 +403,7 @@ def main() -> None:
     if not (data / "meta" / "info.json").exists():
         log(f"demonstrations: {len(tasks)} tasks x {args.demos} -> {data}")
         run([SIM_PY, "sim/metaworld/gen_demos.py", "--tasks", ",".join(tasks), "--episodes", str(args.demos),
-             "--hold", str(args.hold), "--pix-fmt", args.pix_fmt, "--crf", str(args.crf), "--out", str(data),
+             "--hold", str(args.hold), *recording_flags(args), "--out", str(data),
              "--no-progress", *(["--view", args.view] if args.view else [])],
             env={"MUJOCO_GL": "egl"})
     recorded, args.size = data_recording(data)
