@@ -210,8 +210,14 @@ impl Policy {
         }
     }
 
-    /// The loss of one batch under `obj` (L_I, L_II, vanilla or an ablation).
+    /// The loss of one batch under `obj` (L_I, L_II, vanilla or an ablation). Its draws from libtorch's global
+    /// generator (τ, the flow's noise, dropout) hold it ([`wog_nn::with_global_rng`]), so a loss on one thread
+    /// never lands inside a seeded build of a policy on another.
     pub fn loss(&self, batch: &PolicyBatch, obj: &Objective) -> Result<LossOutput> {
+        wog_nn::with_global_rng(|| self.loss_holding_rng(batch, obj))
+    }
+
+    fn loss_holding_rng(&self, batch: &PolicyBatch, obj: &Objective) -> Result<LossOutput> {
         self.validate(batch)?;
         let out = self.vlm_forward(batch)?;
         let features = if obj.needs_future() { Some(self.future_features(batch)?) } else { None };

@@ -109,3 +109,44 @@ fn zero_sample_noise_makes_the_seed_irrelevant_and_scales_in_between() {
     let h = p.act_seeded(&img, "push", 1).unwrap();
     assert!(max_diff(&h, &a0) > 1e-4 && max_diff(&h, &a) > 1e-4, "sample_noise 0.5 equals an end point");
 }
+
+/// Every weight of `a` equals the same-named weight of `b`.
+fn same_weights(a: &Policy, b: &Policy) -> bool {
+    let (va, vb) = (wog_nn::io::named_variables(&a.vs), wog_nn::io::named_variables(&b.vs));
+    va.len() == vb.len() && va.iter().zip(&vb).all(|((na, ta), (nb, tb))| na == nb && ta.equal(tb))
+}
+
+#[test]
+fn a_policy_built_from_a_seed_is_the_same_while_another_thread_seeds_and_trains() {
+    // The state decoder's CI failure: another test thread's `manual_seed`, batch and loss draws landed inside a
+    // seeded build, so two policies from one seed differed. Each now holds the global generator.
+    let cfg = tiny();
+    let reference = Policy::new(&cfg, Device::Cpu, 3).unwrap();
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    let (stop, losses) = (AtomicBool::new(false), AtomicUsize::new(0));
+    std::thread::scope(|s| {
+        s.spawn(|| {
+            let p = Policy::new(&cfg, Device::Cpu, 1).unwrap();
+            let b = common::batch(&cfg, 2);
+            while !stop.load(Ordering::Relaxed) {
+                wog_nn::manual_seed(9);
+                p.loss(&b, &wog_model::Objective::vanilla()).unwrap();
+                losses.fetch_add(1, Ordering::Relaxed);
+            }
+        });
+        while losses.load(Ordering::Relaxed) == 0 {
+            std::thread::yield_now();
+        }
+        let builds = 20;
+        for i in 0..builds {
+            let q = Policy::new(&cfg, Device::Cpu, 3).unwrap();
+            let same = same_weights(&q, &reference);
+            if !same || i == builds - 1 {
+                stop.store(true, Ordering::Relaxed);
+            }
+            assert!(same, "build {i} from seed 3 differs while another thread trains");
+        }
+    });
+    assert!(losses.load(Ordering::Relaxed) > 1, "the other thread trained beside the builds");
+    assert!(!same_weights(&Policy::new(&cfg, Device::Cpu, 4).unwrap(), &reference), "another seed, other weights");
+}

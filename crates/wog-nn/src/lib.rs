@@ -41,9 +41,10 @@ pub enum NnError {
 
 pub type Result<T> = std::result::Result<T, NnError>;
 
-/// Seeds libtorch's global generator (CPU and CUDA).
+/// Seeds libtorch's global generator (CPU and CUDA). Waits for [`with_global_rng`]'s holder, so a seed set on
+/// one thread never resets another's seeded sequence halfway.
 pub fn manual_seed(seed: u64) {
-    tch::manual_seed(seed as i64);
+    with_global_rng(|| tch::manual_seed(seed as i64));
 }
 
 static GLOBAL_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());

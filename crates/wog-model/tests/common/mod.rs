@@ -11,8 +11,13 @@ pub fn tiny() -> PolicyConfig {
     PolicyConfig::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/models/tiny.toml")).unwrap()
 }
 
-/// A random batch of `b` samples for `cfg`, with future frames.
+/// A random batch of `b` samples for `cfg`, with future frames. Drawn holding the global generator, so building
+/// it on one test thread never shifts another's seeded build.
 pub fn batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
+    wog_nn::with_global_rng(|| random_batch(cfg, b))
+}
+
+fn random_batch(cfg: &PolicyConfig, b: i64) -> PolicyBatch {
     let s = cfg.vlm.image_size;
     let o = (Kind::Float, Device::Cpu);
     PolicyBatch {
